@@ -1,0 +1,682 @@
+"""Relay networks: Kumar, Ha, Liu, "Expanding Motor Skills using Relay Networks", CoRL 2018.
+
+A hard motor skill (swing a cartpole up from hanging) is learned as a graph of small
+PPO policies. The root policy solves an easy version that starts near the goal (rho_0);
+each next policy starts further away, at a start distribution rho_{k+1} found by a
+constrained optimisation over its parent's value function (Eq. 3), and is rewarded for
+reaching states the parent's value function calls good, where control is handed over
+(Eq. 4). The file follows the paper's order:
+
+    Task ............. the MDP and the user's choices, as data
+    Alg. 3 ........... compute_threshold (V-bar by an exhaustive 1-D split)
+    Eq. 3 ............ next_mu_rho (scipy SLSQP, torch autograd Jacobians), Appendix D w
+    Eq. 4 ............ relay_hook (hand-over termination and bonus alpha * V_parent)
+    Alg. 1 ........... learn_relay_networks, with the additional value regression
+    execution ........ execute (start at the node of highest V, hand over to parents)
+    baselines ........ train_one (ONE: a single policy with the graph's sample budget)
+    CLI .............. python relay.py cartpole [--out DIR] [--seed N] [--resume] [--evaluate DIR]
+
+Units: every V here is in the units of the true discounted return (ppo.Agent.value),
+which is what Eq. 3, Eq. 4 and Alg. 3 compare against.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+import scipy.optimize
+import torch
+
+import envs
+from ppo import PPO, Agent, NonFiniteError, PPOConfig, fit_value
+
+
+class RelayError(Exception):
+    """A user-facing error: printed as one line, exit code 2."""
+
+
+# ---------------------------------------------------------------------------------------
+# Task: the MDP {S, A, r, T, rho, P} and the user's choices (rho_0, w, alpha, budgets)
+# ---------------------------------------------------------------------------------------
+def reset_to_state(env: gym.Env, state: np.ndarray, seed: int | None = None):
+    """Install `state` in `env` at reset (the interface of envs.py); returns the observation."""
+    return env.reset(seed=seed, options={"state": state})[0]
+
+
+@dataclass
+class Task:
+    """Everything the algorithm needs to know about a problem. Adding a task adds one of these.
+
+    States s are the env's full physical state (what `reset_to` installs); observations are
+    what the policies see, `obs_of_state(s, xp)` maps one to the other with numpy (xp=np) or
+    differentiably with torch (xp=torch) for Eq. 3. Standard deviations are per state entry
+    (the Gaussians are diagonal).
+    """
+    name: str
+    make_env: Callable[[], gym.Env]
+    obs_of_state: Callable  # (states (..., d), xp) -> observations (..., obs_dim)
+    mu_rho: np.ndarray  # original start distribution rho = N(mu_rho, diag(sigma_rho^2))
+    sigma_rho: np.ndarray
+    mu_rho0: np.ndarray  # the root's simpler start distribution rho_0 (Alg. 1 line 3)
+    sigma_rho0: np.ndarray
+    sigma_node: np.ndarray  # std of rho_k for k >= 1 (Eq. 3 gives only the mean)
+    state_low: np.ndarray  # box bounds on states for Eq. 3 and for sampled starts
+    state_high: np.ndarray
+    success: Callable[[np.ndarray, bool], bool]  # (observations (T+1, obs_dim), failed) -> success
+    constraint: Callable | None = None  # C(s) >= 0 of Eq. 3: (states (..., d), xp) -> (..., m)
+    root_termination: Callable[[np.ndarray], np.ndarray] | None = None  # T_0's extra failure, on obs (B, obs_dim)
+    reset_to: Callable = reset_to_state  # (env, state, seed) -> obs
+    alpha: float = 30.0  # Eq. 4 relay bonus weight (paper: 30 in every experiment)
+    w: float | None = None  # Eq. 3 weight; None: Appendix D rule, see `appendix_d_w`
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    root_steps: int = 200_000  # PPO budget of the root (an upper bound: see node_success)
+    node_steps: int = 300_000  # PPO budget of every later node
+    node_success: float = 0.9  # a node is done when its chain succeeds this often from rho_k, twice in a row
+    node_eval_every: int = 5  # PPO updates between those checks
+    node_eval_episodes: int = 32
+    success_target: float = 0.95  # Alg. 1 line 10: "the graph succeeds from rho"
+    max_nodes: int = 6
+    eval_episodes: int = 100
+    threshold_samples: int = 100  # M of Alg. 3
+    regression_episodes: int = 64  # rollouts for the additional value regression
+
+    def sample_states(self, mu, sigma, n: int, rng: np.random.Generator) -> np.ndarray:
+        """n states from N(mu, diag(sigma^2)), clipped to the state box, (n, d)."""
+        s = mu + sigma * rng.standard_normal((n, len(mu)))
+        return np.clip(s, self.state_low, self.state_high)
+
+
+# --- cartpole swing-up (Appendix B.1) ----------------------------------------------------
+def cartpole_success(obs: np.ndarray, failed: bool) -> bool:
+    """Still on the track at the time limit, pole within ~18 deg of upright for the last 1 s."""
+    return (not failed) and len(obs) > 50 and bool(np.all(obs[-50:, 1] > 0.95))
+
+
+def cartpole_task() -> Task:
+    pi = math.pi
+    return Task(
+        name="cartpole",
+        make_env=lambda: gym.make("RelayCartpoleSwingUp-v0", disable_env_checker=True),
+        obs_of_state=envs.CartpoleSwingUp.observation_of_state,
+        constraint=envs.CartpoleSwingUp.constraint,
+        # state [x, theta, x_dot, theta_dot]; theta = 0 upright, pi hanging
+        mu_rho=np.array([0.0, pi, 0.0, 0.0]), sigma_rho=np.array([0.05, 0.05, 0.05, 0.05]),
+        mu_rho0=np.zeros(4), sigma_rho0=np.array([0.2, 0.5, 0.3, 0.8]),
+        sigma_node=np.array([0.2, 0.5, 0.5, 1.0]),
+        state_low=np.array([-1.8, -4.0, -5.0, -10.0]), state_high=np.array([1.8, 4.0, 5.0, 10.0]),
+        root_termination=lambda obs: obs[:, 1] < 0.0,  # pole below horizontal (Appendix B.1)
+        success=cartpole_success,
+        root_steps=100_000, node_steps=300_000,
+    )
+
+
+TASKS: dict[str, Callable[[], Task]] = {"cartpole": cartpole_task}
+
+
+# ---------------------------------------------------------------------------------------
+# The graph Gamma: nodes N_k = {rho_k} and their edges {pi_k, V_k, V-bar_k} to the parent
+# ---------------------------------------------------------------------------------------
+@dataclass
+class Node:
+    mu: np.ndarray  # mean of rho_k
+    sigma: np.ndarray  # std of rho_k
+    parent: int | None  # index of the parent node; None: the dummy root N-bar
+    agent: Agent  # pi_k and V_k
+    v_bar: float = math.inf  # threshold of V_k (Alg. 3); inf until computed
+    w: float | None = None  # Eq. 3 weight chosen from this node's V (Appendix D)
+    samples: int = 0  # PPO training samples
+    seconds: float = 0.0  # wall time to train this node, threshold included
+    t0: bool = False  # trained under the root's T_0 (Alg. 1's root; not the ONE baseline)
+
+
+def _uses_t0(node: Node) -> bool:
+    return node.parent is None and node.t0
+
+
+def value(node: Node, obs: np.ndarray) -> np.ndarray:
+    """V_k of raw observations (B, obs_dim) -> (B,), true return units."""
+    with torch.no_grad():
+        return node.agent.value(obs).numpy().astype(np.float64)
+
+
+# ---------------------------------------------------------------------------------------
+# Batched rollouts: one env per episode, stepped in lockstep, one torch call per node
+# ---------------------------------------------------------------------------------------
+@dataclass
+class Rollouts:
+    returns: np.ndarray  # (B,) undiscounted sum of env rewards
+    discounted: np.ndarray  # (B,) J of the rollout: sum gamma^t r_t (+ alpha gamma^tf g, Eq. 4)
+    failed: np.ndarray  # (B,) ended by a failure condition of T (or T_0 for the root)
+    handed: np.ndarray  # (B,) ended by a hand-over to the parent (single-node rollouts)
+    success: np.ndarray  # (B,) task.success on the whole episode
+    lengths: np.ndarray  # (B,)
+    start_obs: np.ndarray  # (B, obs_dim)
+    obs: list  # per episode (T+1, obs_dim) observations
+    active: list  # per episode (T+1,) index of the node in control
+    rewards: list  # per episode (T,) rewards, relay bonus included
+
+
+def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_node: int | None,
+              single_node: bool, deterministic: bool = True) -> Rollouts:
+    """Roll out from `starts` (B, d).
+
+    single_node=False: execute the graph (section "Applying Relay Networks"): begin at
+    `start_node` or, if None, the node with the highest V; whenever the parent's V exceeds
+    its V-bar, hand over to the parent (repeatedly, in the same step); the root runs to the
+    end; only T ends an episode.
+    single_node=True: run node `start_node` alone under its own T_k (Alg. 1 line 11): a
+    hand-over ends the rollout with the Eq. 4 bonus, the root's extra termination counts
+    as failure. This is what Alg. 3 and the value regression roll out.
+    """
+    B = len(starts)
+    env_list = [task.make_env() for _ in range(B)]
+    obs = np.stack([task.reset_to(e, s, seed + i) for i, (e, s) in enumerate(zip(env_list, starts))]).astype(np.float32)
+    gen = torch.Generator().manual_seed(seed)
+    gamma = task.ppo.gamma
+    if start_node is None:
+        active = np.argmax(np.stack([value(n, obs) for n in graph]), axis=0)
+    else:
+        active = np.full(B, start_node)
+    if not single_node:
+        active = _hand_over(graph, active, obs)
+    alive = np.ones(B, bool)
+    ret, disc, failed, handed = np.zeros(B), np.zeros(B), np.zeros(B, bool), np.zeros(B, bool)
+    obs_hist, act_hist, rew_hist = [[o] for o in obs], [[a] for a in active], [[] for _ in range(B)]
+    hook = relay_hook(task, graph, start_node) if single_node else None
+    t = 0
+    while alive.any():
+        stepped = alive.copy()
+        actions = np.zeros((B, env_list[0].action_space.shape[0]), np.float32)
+        for k in np.unique(active[stepped]):
+            idx = np.flatnonzero(stepped & (active == k))
+            actions[idx] = graph[k].agent.act(obs[idx], deterministic, gen)
+        env_end = np.zeros(B, bool)
+        for i in np.flatnonzero(stepped):
+            a = np.clip(actions[i], env_list[i].action_space.low, env_list[i].action_space.high)
+            obs[i], r, term, trunc, _ = env_list[i].step(a)
+            ret[i], disc[i] = ret[i] + r, disc[i] + gamma ** t * r
+            rew_hist[i].append(r)
+            failed[i] |= term
+            env_end[i] = term or trunc
+        if single_node:
+            ended, bonus = hook(obs)
+            ended &= stepped & ~failed  # a failure pays no relay bonus
+            for i in np.flatnonzero(ended):
+                disc[i] += gamma ** t * bonus[i]
+                rew_hist[i][-1] += bonus[i]
+            if _uses_t0(graph[start_node]):
+                failed |= ended  # T_0's extra condition is a failure ...
+            else:
+                handed |= ended  # ... a hand-over is not
+            env_end |= ended
+        else:
+            active = _hand_over(graph, active, obs)
+        for i in np.flatnonzero(stepped):
+            obs_hist[i].append(obs[i].copy())
+            act_hist[i].append(active[i])
+        alive = stepped & ~env_end
+        t += 1
+    for e in env_list:
+        e.close()
+    obs_arr = [np.array(h) for h in obs_hist]
+    success = np.array([task.success(h, bool(f)) for h, f in zip(obs_arr, failed)])
+    return Rollouts(ret, disc, failed, handed, success, np.array([len(r) for r in rew_hist]),
+                    np.array([h[0] for h in obs_arr]), obs_arr, [np.array(a) for a in act_hist], [np.array(r) for r in rew_hist])
+
+
+def _hand_over(graph: list[Node], active: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """Move control to the parent while V_parent(s) > V-bar_parent (execution rule)."""
+    active = active.copy()
+    for _ in range(len(graph)):
+        parents = np.array([-1 if graph[k].parent is None else graph[k].parent for k in active])
+        moved = False
+        for p in np.unique(parents[parents >= 0]):
+            idx = np.flatnonzero(parents == p)
+            good = value(graph[p], obs[idx]) > graph[p].v_bar
+            active[idx[good]] = p
+            moved |= bool(good.any())
+        if not moved:
+            break
+    return active
+
+
+def execute(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_node: int | None = None) -> Rollouts:
+    """Run the relay graph from each start (deterministic policies)."""
+    return _rollouts(task, graph, starts, seed, start_node, single_node=False)
+
+
+def evaluate(task: Task, graph: list[Node], seed: int, n: int | None = None) -> Rollouts:
+    """The graph from the ORIGINAL rho on `n` seeded starts (default task.eval_episodes)."""
+    rng = np.random.default_rng(seed)
+    starts = task.sample_states(task.mu_rho, task.sigma_rho, n or task.eval_episodes, rng)
+    return execute(task, graph, starts, seed)
+
+
+# ---------------------------------------------------------------------------------------
+# Alg. 3 ComputeThreshold, with the classifier an exhaustive 1-D split (a decision stump)
+# ---------------------------------------------------------------------------------------
+def best_split(v: np.ndarray, good: np.ndarray) -> float:
+    """Threshold V-bar maximising the accuracy of "V > V-bar" as a predictor of `good`.
+
+    Sorts the values and scores every split between distinct neighbours (and below all,
+    above all) in O(M log M). Ties in accuracy go to the highest threshold: the most
+    conservative good zone.
+    """
+    order = np.argsort(v, kind="stable")
+    v, y = np.asarray(v, float)[order], np.asarray(good, bool)[order]
+    M = len(v)
+    # split j: samples [0, j) predicted bad, [j, M) predicted good
+    bad_before = np.concatenate([[0], np.cumsum(~y)])
+    good_from = y.sum() - np.concatenate([[0], np.cumsum(y)])
+    correct = bad_before + good_from  # (M + 1,)
+    valid = np.ones(M + 1, bool)
+    valid[1:M] = v[1:] > v[:-1]  # equal neighbours cannot be separated
+    j = int(np.flatnonzero(valid & (correct == correct[valid].max()))[-1])
+    if j == 0:
+        return float(np.nextafter(v[0], -np.inf))
+    if j == M:
+        return float(v[-1])
+    return float((v[j - 1] + v[j]) / 2)
+
+
+def compute_threshold(task: Task, graph: list[Node], k: int, seed: int) -> tuple[float, dict]:
+    """Alg. 3 for node k: V-bar_k and what it was computed from."""
+    node = graph[k]
+    rng = np.random.default_rng(seed)
+    starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.threshold_samples, rng)  # line 3
+    ro = _rollouts(task, graph, starts, seed, k, single_node=True)  # line 4
+    R = ro.discounted  # line 5: R_i = J(tau_i)
+    # line 6; if every rollout failed (a node that did not learn), we fall back to the mean
+    # of all returns so that "good" still means "better than average" (not in the paper)
+    R_bar = R[~ro.failed].mean() if not ro.failed.all() else R.mean()
+    good = R > R_bar  # lines 7-13
+    v = value(node, ro.start_obs)
+    return best_split(v, good), {"R_bar": float(R_bar), "good": good, "v": v, "starts": starts}  # line 14
+
+
+# ---------------------------------------------------------------------------------------
+# Eq. 3: mu_rho_k = argmin_s V_{k-1}(s) + w ||s - mu_rho||^2  s.t. V_{k-1}(s) >= V-bar, C(s) >= 0
+# ---------------------------------------------------------------------------------------
+def appendix_d_w(v_good: np.ndarray, mu_k: np.ndarray, mu_rho: np.ndarray) -> float:
+    """Appendix D: w makes w ||s - mu_rho||^2 as large as V on successful states near rho_k.
+
+    Our rule: w = mean |V_k(s_i)| over the starts Alg. 3 labelled good, divided by
+    ||mu_k - mu_rho||^2, so at the search's start both terms of Eq. 3 are equal.
+    """
+    d2 = float(np.sum((mu_k - mu_rho) ** 2))
+    return float(np.mean(np.abs(v_good))) / max(d2, 1e-8)
+
+
+def next_mu_rho(V: Callable[[torch.Tensor], torch.Tensor], v_bar: float, x0: np.ndarray, mu_rho: np.ndarray,
+                w: float, constraint: Callable | None = None, bounds=None) -> tuple[np.ndarray, dict]:
+    """Solve Eq. 3 with scipy SLSQP from x0, Jacobians by torch autograd.
+
+    V maps a state tensor (d,) to a scalar tensor; constraint maps (d,) to (m,), >= 0 valid.
+    The objective is divided by |V-bar| + 1 so SLSQP sees numbers near 1 whatever the
+    scale of the returns (the argmin is unchanged).
+    """
+    scale = abs(v_bar) + 1.0
+    mu_t = torch.as_tensor(mu_rho, dtype=torch.float64)
+
+    def with_grad(fn):
+        def f(x):
+            s = torch.tensor(x, dtype=torch.float64, requires_grad=True)
+            y = fn(s)
+            if y.ndim == 0:
+                (g,) = torch.autograd.grad(y, s)
+                return float(y.detach()), g.numpy()
+            jac = torch.stack([torch.autograd.grad(y[i], s, retain_graph=True)[0] for i in range(len(y))])
+            return y.detach().numpy(), jac.numpy()
+        return f
+
+    objective = with_grad(lambda s: (V(s) + w * ((s - mu_t) ** 2).sum()) / scale)
+    v_con = with_grad(lambda s: (V(s) - v_bar) / scale)  # V_{k-1}(s) >= V-bar_{k-1}
+    cons = [{"type": "ineq", "fun": lambda x: v_con(x)[0], "jac": lambda x: v_con(x)[1]}]
+    if constraint is not None:
+        c_fn = with_grad(lambda s: constraint(s, torch))  # C(s) >= 0
+        cons.append({"type": "ineq", "fun": lambda x: c_fn(x)[0], "jac": lambda x: c_fn(x)[1]})
+    res = scipy.optimize.minimize(objective, np.asarray(x0, float), jac=True, method="SLSQP", constraints=cons,
+                                  bounds=bounds, options={"maxiter": 500, "ftol": 1e-9})
+    x = res.x
+    info = {"success": bool(res.success), "message": str(res.message), "nit": int(res.nit),
+            "v": float(V(torch.as_tensor(x)).detach()),
+            "objective_start": float(objective(np.asarray(x0, float))[0] * scale),
+            "objective_end": float(objective(x)[0] * scale)}
+    return x, info
+
+
+def value_of_state(task: Task, node: Node) -> Callable[[torch.Tensor], torch.Tensor]:
+    """V_k as a differentiable function of the state, through task.obs_of_state."""
+    def V(s):
+        return node.agent.value(task.obs_of_state(s, torch).float()[None])[0].double()
+    return V
+
+
+# ---------------------------------------------------------------------------------------
+# Eq. 4: relay objective. T_{k+1} = T + (V_k(s) > V-bar_k); bonus alpha * V_k(s_tf) on hand-over
+# ---------------------------------------------------------------------------------------
+def relay_hook(task: Task, graph: list[Node], k: int):
+    """The PPO step hook of node k: next observations (B, obs_dim) -> (terminate, bonus).
+
+    Root: terminate on T_0's extra condition, no bonus. Others: hand over when the
+    parent's V exceeds its threshold (Alg. 1 line 11) and pay alpha * g(s_tf) with
+    g = V_parent(s_tf) (Eq. 4; we add it to the last step's reward, i.e. discounted by
+    gamma^t of that step).
+    """
+    parent = graph[k].parent
+    if parent is None:
+        def root_hook(obs):
+            if _uses_t0(graph[k]) and task.root_termination is not None:
+                end = np.asarray(task.root_termination(obs), bool)
+            else:
+                end = np.zeros(len(obs), bool)
+            return end, np.zeros(len(obs))
+        return root_hook
+    p = graph[parent]
+
+    def hook(obs):
+        v = value(p, obs)
+        handed = v > p.v_bar
+        return handed, np.where(handed, task.alpha * v, 0.0)
+    return hook
+
+
+class StartFrom(gym.Wrapper):
+    """Starts every episode from a state drawn from N(mu, diag(sigma^2)) (a node's rho_k)."""
+
+    def __init__(self, env: gym.Env, task: Task, mu: np.ndarray, sigma: np.ndarray):
+        super().__init__(env)
+        self.task, self.mu, self.sigma = task, mu, sigma
+        self.rng = np.random.default_rng()
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        s = self.task.sample_states(self.mu, self.sigma, 1, self.rng)[0]
+        return self.task.reset_to(self.env, s, seed), {}
+
+
+# ---------------------------------------------------------------------------------------
+# Alg. 1 LearnRelayNetworks
+# ---------------------------------------------------------------------------------------
+def node_seed(seed: int, k: int) -> int:
+    """Every node has its own seed, so a resumed run trains exactly what it would have."""
+    return seed * 1000 + 17 * k + 1
+
+
+def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray, parent: int | None, seed: int,
+               log=print, budget: int | None = None, label: str | None = None, uses_t0: bool = True) -> Node:
+    """PolicySearch (Alg. 1 lines 5/14), the additional value regression, ComputeThreshold (lines 6/15).
+
+    Appends the node to `graph` (while training, so that the hook sees it) and returns it."""
+    t0 = time.perf_counter()
+    k = len(graph)
+    torch.manual_seed(seed)
+    env = task.make_env()
+    agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], task.ppo.hidden, task.ppo.init_log_std,
+                  task.ppo.obs_clip)
+    env.close()
+    node = Node(mu=np.asarray(mu, float), sigma=np.asarray(sigma, float), parent=parent, agent=agent,
+                t0=uses_t0 and parent is None)
+    graph.append(node)
+    fns = [lambda: StartFrom(task.make_env(), task, node.mu, node.sigma) for _ in range(task.ppo.n_envs)]
+    ppo = PPO(fns, task.ppo, agent=agent, step_hook=relay_hook(task, graph, k), seed=seed)
+    budget = budget or (task.root_steps if parent is None else task.node_steps)
+    label = label or f"node {k}"
+    streak = [0]
+    eval_rng = np.random.default_rng(seed + 1)
+
+    def callback(info):
+        line = (f"[{label}] update {info['update']:3d}/{info['n_updates']}  samples {info['samples']:8,d}  "
+                f"return {info['mean_return']:10.1f}  {'hand-over' if parent is not None else 'T0-end':>9} "
+                f"{100 * info['hook_end_rate']:5.1f}%  {info['steps_per_s']:6.0f} steps/s")
+        if info["update"] % task.node_eval_every:
+            if info["update"] % 5 == 0:
+                log(line)
+            return False
+        starts = task.sample_states(node.mu, node.sigma, task.node_eval_episodes, eval_rng)
+        rate = execute(task, graph, starts, seed + 2, start_node=k).success.mean()
+        streak[0] = streak[0] + 1 if rate >= task.node_success else 0
+        log(f"{line}  chain success from rho_{k} {100 * rate:5.1f}%")
+        return streak[0] >= 2
+
+    try:
+        ppo.learn(budget, callback)
+    finally:
+        ppo.close()
+    node.samples = ppo.samples
+    # "additional regression on the value function" (paper, Analyses): fit V_k to the
+    # returns of the final deterministic policy under T_k, which is what execution runs.
+    rng = np.random.default_rng(seed + 3)
+    starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.regression_episodes, rng)
+    ro = _rollouts(task, graph, starts, seed + 3, k, single_node=True)
+    obs, targets = regression_targets(task, node, ro)
+    before, after = fit_value(agent, obs, targets, seed=seed)
+    node.v_bar, th = compute_threshold(task, graph, k, seed + 4)
+    node.w = task.w if task.w is not None else appendix_d_w(th["v"][th["good"]] if th["good"].any() else th["v"],
+                                                              node.mu, task.mu_rho)
+    node.seconds = time.perf_counter() - t0
+    log(f"[{label}] done: {node.samples:,d} samples, {node.seconds:.0f} s; value regression mse {before:.3g} -> "
+        f"{after:.3g}; Alg. 3: R-bar {th['R_bar']:.1f}, {th['good'].mean() * 100:.0f}% good, V-bar {node.v_bar:.1f}")
+    return node
+
+
+def regression_targets(task: Task, node: Node, ro: Rollouts) -> tuple[np.ndarray, np.ndarray]:
+    """(obs, discounted return-to-go) of every step of single-node rollouts; a rollout cut
+    by the time limit is bootstrapped with V at the cut, as in training."""
+    gamma, X, Y = task.ppo.gamma, [], []
+    for obs, rew, failed, handed in zip(ro.obs, ro.rewards, ro.failed, ro.handed):
+        g = 0.0 if failed or handed else float(value(node, obs[-1:])[0])
+        out = np.zeros(len(rew))
+        for t in reversed(range(len(rew))):
+            g = rew[t] + gamma * g
+            out[t] = g
+        X.append(obs[:-1])
+        Y.append(out)
+    return np.concatenate(X), np.concatenate(Y)
+
+
+def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = False, max_nodes: int | None = None,
+                         log=print) -> list[Node]:
+    """Alg. 1. Checkpoints every finished node in `out`; resumes from there if asked."""
+    max_nodes = max_nodes or task.max_nodes
+    graph = load_graph(task, out, seed) if resume else []
+    if resume and graph:
+        log(f"resuming from {len(graph)} finished node(s) in {out}")
+    out.mkdir(parents=True, exist_ok=True)
+    if not graph:  # lines 2-8: the root from rho_0
+        train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, node_seed(seed, 0), log)
+        save_graph(task, graph, out, seed)
+    while True:
+        k = len(graph) - 1
+        ev = evaluate(task, graph, seed + 100_000 + k, task.eval_episodes)  # line 10
+        log(f"graph of {len(graph)} node(s): success from rho {100 * ev.success.mean():.0f}% "
+            f"(mean return {ev.returns.mean():.1f})")
+        if ev.success.mean() >= task.success_target:
+            break
+        if len(graph) >= max_nodes:
+            log(f"stopping at the maximum of {max_nodes} nodes without reaching "
+                f"{100 * task.success_target:.0f}% success")
+            break
+        # line 12: rho_{k+1} from Eq. 3, starting the search at mu_{rho_k}
+        node = graph[k]
+        mu, info = next_mu_rho(value_of_state(task, node), node.v_bar, node.mu, task.mu_rho, node.w,
+                               task.constraint, list(zip(task.state_low, task.state_high)))
+        log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{k + 1} = {np.round(mu, 3).tolist()}  V_{k} = {info['v']:.1f} "
+            f"(V-bar {node.v_bar:.1f}), SLSQP: {info['message']}")
+        # lines 11, 13-17: train pi_{k+1} on Eq. 4 under T_{k+1}, threshold, add node and edge
+        train_node(task, graph, mu, task.sigma_node, k, node_seed(seed, k + 1), log)
+        save_graph(task, graph, out, seed)
+    return graph
+
+
+# ---------------------------------------------------------------------------------------
+# Checkpoints: graph.json (nodes, edges, thresholds) + node_k.pt (pi_k, V_k)
+# ---------------------------------------------------------------------------------------
+def save_graph(task: Task, graph: list[Node], out: Path, seed: int, name: str = "graph.json") -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    nodes = []
+    for k, n in enumerate(graph):
+        n.agent.save(out / f"node_{k}.pt")
+        nodes.append({"mu": n.mu.tolist(), "sigma": n.sigma.tolist(), "parent": n.parent, "v_bar": n.v_bar, "w": n.w,
+                      "samples": n.samples, "seconds": n.seconds, "t0": n.t0, "file": f"node_{k}.pt"})
+    meta = {"task": task.name, "seed": seed, "state_dim": len(task.mu_rho), "nodes": nodes}
+    tmp = out / (name + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=1))
+    os.replace(tmp, out / name)  # atomic: a kill mid-write leaves the previous graph intact
+
+
+def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "graph.json") -> list[Node]:
+    """Load a saved graph; RelayError (one line) on a missing, corrupt or mismatched one."""
+    path = Path(out) / name
+    if not path.exists():
+        raise RelayError(f"no saved graph in {out} ({name} missing)")
+    try:
+        meta = json.loads(path.read_text())
+        nodes_meta = meta["nodes"]
+    except (ValueError, KeyError, TypeError) as e:
+        raise RelayError(f"{path}: corrupt graph file ({type(e).__name__})") from None
+    if meta.get("task") != task.name:
+        raise RelayError(f"{path} holds a graph for task {meta.get('task')!r}, not {task.name!r}")
+    if seed is not None and meta.get("seed") != seed:
+        raise RelayError(f"{path} was trained with --seed {meta.get('seed')}, not {seed}; resume with that seed")
+    graph = []
+    for m in nodes_meta:
+        try:
+            agent = Agent.load(Path(out) / m["file"])
+        except ValueError as e:
+            raise RelayError(str(e)) from None
+        graph.append(Node(np.array(m["mu"]), np.array(m["sigma"]), m["parent"], agent, float(m["v_bar"]), m["w"],
+                          int(m["samples"]), float(m["seconds"]), bool(m.get("t0", False))))
+    env = task.make_env()
+    if graph and graph[0].agent.obs_dim != env.observation_space.shape[0]:
+        raise RelayError(f"{path}: the saved policies observe {graph[0].agent.obs_dim} numbers, "
+                         f"task {task.name!r} gives {env.observation_space.shape[0]}")
+    return graph
+
+
+# ---------------------------------------------------------------------------------------
+# Baseline ONE: a single policy from rho with the same number of samples
+# ---------------------------------------------------------------------------------------
+def train_one(task: Task, samples: int, seed: int, log=print) -> list[Node]:
+    """One PPO policy trained on the original task from rho (no T_0, no relay), as a
+    one-node graph so that `evaluate` runs it."""
+    graph: list[Node] = []
+    train_node(task, graph, task.mu_rho, task.sigma_rho, None, node_seed(seed, 99), log, budget=samples,
+               label="ONE", uses_t0=False)
+    return graph
+
+
+# ---------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------
+def summary(task: Task, graph: list[Node], ev: Rollouts, seed: int, wall: float) -> dict:
+    return {"task": task.name, "seed": seed, "nodes": len(graph), "samples": int(sum(n.samples for n in graph)),
+            "wall_seconds": round(wall, 1), "success_rate": float(ev.success.mean()),
+            "mean_return": float(ev.returns.mean()), "eval_episodes": len(ev.returns),
+            "per_node": [{"node": k, "parent": n.parent, "mu_rho": np.round(n.mu, 4).tolist(), "v_bar": n.v_bar,
+                          "samples": n.samples, "seconds": round(n.seconds, 1)} for k, n in enumerate(graph)]}
+
+
+def print_summary(s: dict, log=print) -> None:
+    log(f"\n{'node':>4} {'parent':>6} {'mu_rho':<36} {'V-bar':>12} {'samples':>9} {'seconds':>8}")
+    for n in s["per_node"]:
+        mu = "[" + ", ".join(f"{v:.2f}" for v in n["mu_rho"]) + "]"
+        log(f"{n['node']:>4} {str(n['parent']):>6} {mu:<36} {n['v_bar']:>12.1f} {n['samples']:>9,d} {n['seconds']:>8.1f}")
+    log(f"task {s['task']}, seed {s['seed']}: {s['nodes']} nodes, {s['samples']:,d} samples, {s['wall_seconds']:.0f} s; "
+        f"success from rho {100 * s['success_rate']:.0f}% over {s['eval_episodes']} rollouts, "
+        f"mean return {s['mean_return']:.1f}")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit code 2
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _count(name):
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
+        if v < 0 or (name != "--seed" and v == 0):
+            raise argparse.ArgumentTypeError(f"{name} must be {'>= 0' if name == '--seed' else '>= 1'}, got {v}")
+        return v
+    return parse
+
+
+def main(argv=None) -> int:
+    p = _Parser(prog="relay.py", description="Relay networks (Kumar, Ha, Liu, CoRL 2018): learn a graph of PPO "
+                "policies that relay to each other, or evaluate a saved one.")
+    p.add_argument("task", choices=sorted(TASKS), help="which task")
+    p.add_argument("--out", type=Path, help="run folder (default runs/TASK)")
+    p.add_argument("--seed", type=_count("--seed"), default=0, help="random seed (default 0)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run from its last finished node")
+    p.add_argument("--evaluate", type=Path, metavar="DIR", help="re-evaluate the graph saved in DIR, no training")
+    p.add_argument("--episodes", type=_count("--episodes"), help="evaluation rollouts (default 100)")
+    p.add_argument("--max-nodes", type=_count("--max-nodes"), help="stop Alg. 1 after this many nodes")
+    p.add_argument("--baseline", choices=["one"], help="train the ONE baseline with the graph's sample count")
+    p.add_argument("--samples", type=_count("--samples"), help="sample budget of --baseline (default: the graph's)")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)  # small networks: 1 thread is as fast as 2 (REFERENCE.md)
+    task = TASKS[args.task]()
+    if args.episodes:
+        task.eval_episodes = args.episodes
+    out = args.out or Path("runs") / task.name
+    t0 = time.perf_counter()
+    try:
+        if args.evaluate is not None:
+            if not args.evaluate.is_dir():
+                raise RelayError(f"run folder {args.evaluate} does not exist")
+            graph = load_graph(task, args.evaluate)
+            ev = evaluate(task, graph, args.seed + 7)
+            print_summary(summary(task, graph, ev, args.seed, sum(n.seconds for n in graph)))
+            return 0
+        if args.baseline == "one":
+            samples = args.samples
+            if samples is None:
+                sfile = out / "summary.json"
+                if not sfile.exists():
+                    raise RelayError(f"--baseline one needs --samples N or a finished relay run in {out}")
+                samples = json.loads(sfile.read_text())["samples"]
+            graph = train_one(task, samples, args.seed)
+            save_graph(task, graph, out / "one", args.seed)
+            ev = evaluate(task, graph, args.seed + 7)
+            s = summary(task, graph, ev, args.seed, time.perf_counter() - t0)
+            s["method"] = "ONE"
+            (out / "one" / "summary.json").write_text(json.dumps(s, indent=1))
+            print_summary(s)
+            return 0
+        if not args.resume and (out / "graph.json").exists():
+            raise RelayError(f"{out} already holds a trained graph; pass --resume to continue it or --out to start anew")
+        graph = learn_relay_networks(task, out, args.seed, args.resume, args.max_nodes)
+        ev = evaluate(task, graph, args.seed + 7)
+        s = summary(task, graph, ev, args.seed, time.perf_counter() - t0 if not args.resume else
+                    sum(n.seconds for n in graph))
+        s["method"] = "AUTO"
+        (out / "summary.json").write_text(json.dumps(s, indent=1))
+        print_summary(s)
+        print(f"graph and summary saved in {out}/")
+        return 0
+    except RelayError as e:
+        print(f"relay.py: error: {e}", file=sys.stderr)
+        return 2
+    except NonFiniteError as e:
+        print(f"relay.py: stopped: {e}; the finished nodes are saved in {out}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"\nrelay.py: interrupted; finished nodes are saved in {out}; continue with --resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,488 @@
+"""The paper as executable claims (Kumar, Ha, Liu, CoRL 2018), with real pymunk and real torch.
+
+Tiny budgets, seeded, no wall-clock asserts. Run: pytest
+"""
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+import envs
+import relay
+from ppo import PPO, Agent, NonFiniteError, PPOConfig, fit_value, gae
+
+torch.set_num_threads(1)
+HERE = Path(__file__).parent
+
+
+# ------------------------------------------------------------------ helpers
+def value_agent(obs_dim, act_dim, feature: int, scale: float = 100.0) -> Agent:
+    """A real Agent whose V is strictly increasing in observation[feature] and whose policy
+    outputs 0: weights set by hand so tests know where V crosses a threshold."""
+    torch.manual_seed(0)
+    a = Agent(obs_dim, act_dim, hidden=(4, 4))
+    with torch.no_grad():
+        for layer in list(a.v) + list(a.pi):
+            if isinstance(layer, torch.nn.Linear):
+                layer.weight.zero_()
+                layer.bias.zero_()
+        a.v[0].weight[0, feature] = 0.5  # tanh(0.5 f) then tanh(. ) then * scale: monotone in f
+        a.v[2].weight[0, 0] = 1.0
+        a.v[4].weight[0, 0] = scale
+    return a
+
+
+def small_task(**changes) -> relay.Task:
+    task = relay.cartpole_task()
+    task.ppo = PPOConfig(n_envs=2, n_steps=64, epochs=2, minibatch=64, hidden=(16, 16))
+    for k, v in dict(root_steps=256, node_steps=256, node_eval_every=2, node_eval_episodes=2, eval_episodes=4,
+                     threshold_samples=8, regression_episodes=2, max_nodes=2).items():
+        setattr(task, k, v)
+    for k, v in changes.items():
+        setattr(task, k, v)
+    return task
+
+
+def run_cli(*args, cwd=HERE):
+    return subprocess.run([sys.executable, str(HERE / "relay.py"), *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=300)
+
+
+# ------------------------------------------------------------------ environment (Appendix B.1)
+def test_cartpole_passes_gymnasium_check_env():
+    check_env(envs.CartpoleSwingUp(), skip_render_check=True)
+    check_env(gym.make("RelayCartpoleSwingUp-v0").unwrapped, skip_render_check=True)
+
+
+def test_state_set_then_get_round_trips():
+    env = envs.CartpoleSwingUp()
+    for s in ([0.3, 0.7, -1.2, 2.5], [-1.5, -3.0, 0.4, -7.0], [0.0, math.pi - 1e-9, 0.0, 0.0]):
+        env.reset(options={"state": s})
+        np.testing.assert_allclose(env.state, s, atol=1e-12)
+
+
+def test_observation_of_state_is_the_env_observation_in_numpy_and_torch():
+    env = envs.CartpoleSwingUp()
+    obs, _ = env.reset(seed=3)
+    for _ in range(20):
+        obs, *_ = env.step(env.action_space.sample())
+        np.testing.assert_allclose(env.observation_of_state(env.state), obs, atol=1e-6)
+    s = torch.tensor(env.state, requires_grad=True)
+    o = env.observation_of_state(s, torch)
+    o[1].backward()  # d cos(theta) / d theta = -sin(theta)
+    assert s.grad[1].item() == pytest.approx(-math.sin(env.state[1]), abs=1e-9)
+
+
+def test_upright_is_unambiguous_and_hanging_wraps_to_one_observation():
+    obs = envs.CartpoleSwingUp.observation_of_state(np.array([[0, math.pi, 0, 0], [0, -math.pi, 0, 0]]))
+    np.testing.assert_allclose(obs[0], obs[1], atol=1e-12)
+    assert envs.wrap_angle(2 * math.pi + 0.1) == pytest.approx(0.1)
+
+
+def test_reward_is_cos_theta_minus_x2_minus_control_plus_2():
+    env = envs.CartpoleSwingUp()
+    env.reset(options={"state": [0.5, 0.0, 0.0, 0.0]})
+    _, r, *_ = env.step(np.array([0.5], np.float32))
+    x, th = env.state[0], env.state[1]
+    assert r == pytest.approx(math.cos(th) - x * x - 0.01 * 0.25 + 2, abs=1e-9)
+
+
+def test_leaving_the_track_terminates_and_time_limit_truncates():
+    env = gym.make("RelayCartpoleSwingUp-v0")
+    env.reset(options={"state": [1.99, 0.0, 3.0, 0.0]})
+    _, _, term, trunc, _ = env.step(np.array([1.0], np.float32))
+    assert term and not trunc
+    env.reset(seed=0)
+    for t in range(400):
+        _, _, term, trunc, _ = env.step(np.zeros(1, np.float32))
+        assert not term
+    assert trunc
+
+
+def test_unpushed_pole_falls_from_near_upright():
+    env = envs.CartpoleSwingUp()
+    env.reset(options={"state": [0.0, 0.05, 0.0, 0.0]})
+    angles = []
+    for _ in range(100):
+        env.step(np.zeros(1, np.float32))
+        angles.append(abs(env.state[1]))
+    assert max(angles) > 3.0  # swung down through hanging: gravity acts, physics not frozen
+
+
+def test_bad_state_option_is_rejected():
+    with pytest.raises(ValueError, match="4 finite numbers"):
+        envs.CartpoleSwingUp().reset(options={"state": [0.0, float("nan"), 0.0, 0.0]})
+
+
+def test_rgb_array_render():
+    pytest.importorskip("pygame")
+    env = gym.make("RelayCartpoleSwingUp-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (300, 600, 3) and frame.dtype == np.uint8 and frame.min() < 255
+    env.close()
+
+
+def test_same_seed_same_rollouts():
+    task = relay.cartpole_task()
+    graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, Agent(5, 1, (8, 8)), t0=True)]
+    a = relay.evaluate(task, graph, seed=5, n=3)
+    b = relay.evaluate(task, graph, seed=5, n=3)
+    for x, y in zip(a.obs, b.obs):
+        np.testing.assert_array_equal(x, y)
+    c = relay.evaluate(task, graph, seed=6, n=3)
+    assert not np.array_equal(a.obs[0], c.obs[0])
+
+
+# ------------------------------------------------------------------ Alg. 3 ComputeThreshold
+def brute_force_split(v, good):
+    cands = np.concatenate([[v.min() - 1], (np.sort(v)[1:] + np.sort(v)[:-1]) / 2, [v.max()]])
+    acc = np.array([np.mean((v > c) == good) for c in cands])
+    return acc.max(), cands
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_threshold_equals_brute_force_best_split(seed):
+    rng = np.random.default_rng(seed)
+    v = np.round(rng.normal(size=30), 1)  # rounding makes ties in V
+    good = rng.random(30) < 1 / (1 + np.exp(-3 * v))
+    v_bar = relay.best_split(v, good)
+    best, _ = brute_force_split(v, good)
+    assert np.mean((v > v_bar) == good) == pytest.approx(best)
+
+
+def test_threshold_separates_good_from_bad_states():
+    v = np.array([5.0, 1.0, 3.0, 9.0, 7.0, 2.0])
+    good = v > 4
+    v_bar = relay.best_split(v, good)
+    assert 3.0 < v_bar < 5.0
+    assert np.array_equal(v > v_bar, good)
+
+
+def test_threshold_ties_go_to_the_conservative_split():
+    # [1 bad, 2 good, 3 bad, 4 good]: splits at 1.5 and 3.5 both get 3/4 right
+    assert relay.best_split(np.array([1.0, 2.0, 3.0, 4.0]), np.array([0, 1, 0, 1], bool)) == 3.5
+
+
+def test_compute_threshold_labels_by_mean_return_of_unfailed_rollouts():
+    task = small_task(threshold_samples=12)
+    agent = value_agent(5, 1, feature=1)  # V increases with cos(theta)
+    graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, agent, t0=True)]
+    v_bar, info = relay.compute_threshold(task, graph, 0, seed=1)
+    assert len(info["v"]) == 12
+    ro = relay._rollouts(task, graph, info["starts"], 1, 0, single_node=True)
+    assert ro.failed.all()  # the do-nothing policy lets every pole fall below horizontal (T_0)
+    R_bar = ro.discounted.mean()  # our fallback when no rollout survives; else the mean over survivors
+    assert info["R_bar"] == pytest.approx(R_bar)
+    np.testing.assert_array_equal(info["good"], ro.discounted > R_bar)
+    best, _ = brute_force_split(info["v"], info["good"])
+    assert np.mean((info["v"] > v_bar) == info["good"]) == pytest.approx(best)
+
+
+# ------------------------------------------------------------------ Eq. 3 next rho by SLSQP
+def test_eq3_slsqp_satisfies_constraints_and_lowers_the_objective():
+    # analytic V: high near the origin; good zone V >= 6 is the ball |s| <= 2; mu_rho far away
+    V = lambda s: 10.0 - (s ** 2).sum()
+    C = lambda s, xp: (1.0 - s[..., 1:2])  # environment constraint s_1 <= 1
+    mu_rho = np.array([5.0, 5.0])
+    x0 = np.array([0.1, 0.0])
+    mu, info = relay.next_mu_rho(V, 6.0, x0, mu_rho, w=0.5, constraint=C)
+    assert float(V(torch.tensor(mu))) >= 6.0 - 1e-6
+    assert C(mu, np) >= -1e-6
+    f = lambda s: float(V(torch.tensor(s))) + 0.5 * np.sum((s - mu_rho) ** 2)
+    assert f(mu) < f(x0)
+    # the analytic answer: on the good zone's boundary |s| = 2, pressed against s_1 = 1
+    np.testing.assert_allclose(mu, [math.sqrt(3), 1.0], atol=1e-4)
+
+
+def test_eq3_differentiates_through_a_real_value_network():
+    task = relay.cartpole_task()
+    node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), t0=True)
+    V = relay.value_of_state(task, node)
+    v_bar = float(V(torch.tensor([0.0, 0.5, 0.0, 0.0], dtype=torch.float64)))
+    mu, info = relay.next_mu_rho(V, v_bar, np.zeros(4), task.mu_rho, w=1.0, constraint=task.constraint,
+                                 bounds=list(zip(task.state_low, task.state_high)))
+    assert abs(mu[1]) == pytest.approx(0.5, abs=1e-3)  # V depends only on cos(theta): |theta| = 0.5 boundary
+    assert info["objective_end"] < info["objective_start"]
+
+
+def test_appendix_d_w_balances_the_two_terms():
+    v_good, mu_k, mu_rho = np.array([100.0, 300.0]), np.zeros(2), np.array([3.0, 4.0])
+    w = relay.appendix_d_w(v_good, mu_k, mu_rho)
+    assert w * 25.0 == pytest.approx(200.0)
+
+
+# ------------------------------------------------------------------ Eq. 4 relay objective
+def two_node_graph(task, v_bar):
+    parent = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), v_bar=v_bar, t0=True)
+    torch.manual_seed(1)
+    child = relay.Node(task.mu_rho, task.sigma_node, 0, Agent(5, 1, (8, 8), init_log_std=0.0))
+    return [parent, child]
+
+
+def test_relay_bonus_is_paid_only_on_handover():
+    task = relay.cartpole_task()
+    graph = two_node_graph(task, v_bar=0.0)
+    obs = task.obs_of_state(np.array([[0, 0.1, 0, 0], [0, 3.0, 0, 0], [0, 1.4, 0, 0], [0, 1.7, 0, 0]])).astype(np.float32)
+    v_parent = relay.value(graph[0], obs)
+    graph[0].v_bar = float(np.sort(v_parent)[1]) + 1e-3  # between 2nd and 3rd
+    handed, bonus = relay.relay_hook(task, graph, 1)(obs)
+    np.testing.assert_array_equal(handed, v_parent > graph[0].v_bar)
+    assert handed.sum() == 2
+    np.testing.assert_allclose(bonus[handed], task.alpha * v_parent[handed], rtol=1e-6)
+    assert np.all(bonus[~handed] == 0)
+
+
+def test_root_hook_ends_on_t0_with_no_bonus():
+    task = relay.cartpole_task()
+    graph = two_node_graph(task, 0.0)
+    obs = task.obs_of_state(np.array([[0, 0.1, 0, 0], [0, 2.0, 0, 0]])).astype(np.float32)
+    end, bonus = relay.relay_hook(task, graph, 0)(obs)
+    assert end.tolist() == [False, True] and np.all(bonus == 0)
+    graph[0].t0 = False  # the ONE baseline trains without T_0
+    end, _ = relay.relay_hook(task, graph, 0)(obs)
+    assert not end.any()
+
+
+def test_ppo_pays_the_hook_bonus_only_when_the_hook_ends_the_episode():
+    task = relay.cartpole_task()
+    graph = two_node_graph(task, 0.0)
+    graph[0].v_bar = float(relay.value(graph[0], task.obs_of_state(np.array([[0, 1.2, 0, 0]])).astype(np.float32))[0])
+    fns = [lambda: relay.StartFrom(task.make_env(), task, np.array([0, 1.6, 0, -3.0]), np.full(4, 0.05))] * 2
+    ppo = PPO(fns, PPOConfig(n_envs=2, n_steps=64, norm_reward=False), agent=graph[1].agent,
+              step_hook=relay.relay_hook(task, graph, 1), seed=0)
+    z, act, logp, rew, done, val, nval = ppo.rollout()[0]
+    big = rew > 100  # the bonus alpha * V_parent is ~ 30 * 100
+    assert big.any(), "the pole swinging towards upright must cross V-bar"
+    assert np.all(done[big]) and np.all(rew[~done.astype(bool)] < 4)
+
+
+# ------------------------------------------------------------------ execution
+def test_handover_happens_when_parent_value_exceeds_threshold():
+    task = relay.cartpole_task()
+    graph = two_node_graph(task, 0.0)
+    graph[0].v_bar = float(relay.value(graph[0], task.obs_of_state(np.array([[0, 1.0, 0, 0]])).astype(np.float32))[0])
+    starts = np.array([[0, 1.5, 0, -6.0], [0, -1.5, 0, 6.0]])  # swinging up through |theta| = 1
+    ro = relay.execute(task, graph, starts, seed=0, start_node=1)
+    for obs, active in zip(ro.obs, ro.active):
+        v = relay.value(graph[0], obs)
+        first = int(np.argmax(v > graph[0].v_bar))
+        assert v[first] > graph[0].v_bar and np.all(v[:first] <= graph[0].v_bar)
+        assert np.all(active[:first] == 1) and active[first] == 0
+        assert np.all(active[first:] == 0)  # the root runs to the end
+
+
+def test_execution_starts_at_the_node_with_highest_value():
+    task = relay.cartpole_task()
+    graph = two_node_graph(task, v_bar=1e9)  # never hand over
+    graph[1].agent = value_agent(5, 1, feature=1, scale=-100.0)  # child's V is high where parent's is low
+    ro = relay.execute(task, graph, np.array([[0, 0.1, 0, 0], [0, 3.0, 0, 0]]), seed=0)
+    assert ro.active[0][0] == 0 and ro.active[1][0] == 1
+
+
+# ------------------------------------------------------------------ PPO
+def test_gae_matches_a_plain_reference_loop():
+    rng = np.random.default_rng(0)
+    T, N, g, lam = 7, 3, 0.9, 0.8
+    r, v, nv = rng.normal(size=(T, N)), rng.normal(size=(T, N)), rng.normal(size=(T, N))
+    d = (rng.random((T, N)) < 0.3).astype(float)
+    adv, ret = gae(r, v, nv, d, g, lam)
+    for n in range(N):
+        for t in range(T):
+            a, coef = 0.0, 1.0
+            for u in range(t, T):
+                delta = r[u, n] + g * nv[u, n] * (1 - d[u, n]) - v[u, n]
+                a += coef * delta
+                if d[u, n]:
+                    break
+                coef *= g * lam
+            assert adv[t, n] == pytest.approx(a)
+    np.testing.assert_allclose(ret, adv + v)
+
+
+class Bandit(gym.Env):
+    """Obs: a target in [-1, 1]; reward -(a - target)^2; fixed-length episodes cut by a time limit."""
+    observation_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+    action_space = gym.spaces.Box(-2, 2, (1,), np.float32)
+
+    def __init__(self, nan_at=None):
+        self.nan_at, self.t = nan_at, 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.target = self.np_random.uniform(-1, 1, 1).astype(np.float32)
+        return self.target, {}
+
+    def step(self, a):
+        self.t += 1
+        r = -float((a[0] - self.target[0]) ** 2)
+        self.target = self.np_random.uniform(-1, 1, 1).astype(np.float32)
+        obs = self.target if self.nan_at is None or self.t < self.nan_at else np.array([np.nan], np.float32)
+        return obs, r, False, False, {}
+
+
+def test_truncation_is_bootstrapped_with_v_and_termination_is_not():
+    fns = [lambda: gym.wrappers.TimeLimit(Bandit(), 5)] * 2
+    ppo = PPO(fns, PPOConfig(n_envs=2, n_steps=12, norm_reward=False, norm_obs=False), seed=0)
+    z, act, logp, rew, done, val, nval = ppo.rollout()[0]  # norm_obs=False: z is the raw target
+    assert done.sum() == 4  # steps 5 and 10 of each env are time-limit cuts
+    raw = -(np.clip(act[..., 0], -2, 2) - z[..., 0]) ** 2
+    np.testing.assert_allclose(rew, raw + 0.99 * nval * done, rtol=1e-5, atol=1e-5)
+    # GAE treats the cut as the end: nothing beyond it leaks into the advantage
+    adv, _ = gae(rew, val, nval, done, 0.99, 0.95)
+    t, n = np.argwhere(done == 1)[0]
+    assert adv[t, n] == pytest.approx(rew[t, n] - val[t, n], abs=1e-5)
+    # a termination (here: the hook ending every episode) pays no bootstrap
+    ppo = PPO(fns, PPOConfig(n_envs=2, n_steps=4, norm_reward=False, norm_obs=False), seed=0,
+              step_hook=lambda obs: (np.ones(len(obs), bool), np.zeros(len(obs))))
+    z, act, logp, rew, done, val, nval = ppo.rollout()[0]
+    np.testing.assert_allclose(rew, -(np.clip(act[..., 0], -2, 2) - z[..., 0]) ** 2, rtol=1e-5, atol=1e-6)
+
+
+def test_ppo_learns_a_trivially_learnable_task():
+    fns = [lambda: gym.wrappers.TimeLimit(Bandit(), 16)] * 4
+    cfg = PPOConfig(n_envs=4, n_steps=64, epochs=4, minibatch=64, lr=3e-3, hidden=(16, 16), anneal_lr=False)
+    torch.manual_seed(0)
+    ppo = PPO(fns, cfg, seed=0)
+    returns = []
+    ppo.learn(256 * 30, lambda info: returns.append(info["mean_return"]) and False)
+    assert np.mean(returns[-3:]) > 0.3 * np.mean(returns[:3])  # the squared error drops by >70%
+    obs = np.linspace(-1, 1, 9, dtype=np.float32)[:, None]
+    assert np.abs(ppo.agent.act(obs)[:, 0] - obs[:, 0]).mean() < 0.25
+
+
+def test_nonfinite_observation_stops_training_with_a_clear_error():
+    ppo = PPO([lambda: Bandit(nan_at=3)], PPOConfig(n_envs=1, n_steps=8), seed=0)
+    with pytest.raises(NonFiniteError, match="non-finite observation"):
+        ppo.learn(8)
+
+
+def test_save_load_gives_identical_actions_and_values(tmp_path):
+    torch.manual_seed(0)
+    a = Agent(5, 1, (8, 8))
+    a.obs_rms.update(np.random.default_rng(0).normal(size=(50, 5)))
+    a.ret_std.fill_(3.0)
+    a.save(tmp_path / "a.pt")
+    b = Agent.load(tmp_path / "a.pt")
+    obs = np.random.default_rng(1).normal(size=(10, 5)).astype(np.float32)
+    np.testing.assert_array_equal(a.act(obs), b.act(obs))
+    np.testing.assert_array_equal(a.value(obs).detach().numpy(), b.value(obs).detach().numpy())
+
+
+def test_value_regression_fits_the_targets():
+    torch.manual_seed(0)
+    a = Agent(1, 1, (16, 16))
+    a.ret_std.fill_(50.0)  # as PPO's reward scaling leaves it
+    obs = np.linspace(-1, 1, 256, dtype=np.float32)[:, None]
+    before, after = fit_value(a, obs, 50 * obs[:, 0] + 100, epochs=200, lr=3e-3)
+    assert after < 0.05 * before
+
+
+# ------------------------------------------------------------------ Alg. 1, checkpoints, CLI
+def test_alg1_builds_a_chain_checkpoints_it_and_resumes(tmp_path):
+    task = small_task()
+    graph = relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda *_: None)
+    assert 1 <= len(graph) <= 2
+    assert graph[0].parent is None and all(n.parent == k for k, n in enumerate(graph[1:]))
+    loaded = relay.load_graph(task, tmp_path, seed=0)
+    obs = task.obs_of_state(task.sample_states(task.mu_rho, task.sigma_rho, 5, np.random.default_rng(0)))
+    for n, m in zip(graph, loaded):
+        np.testing.assert_array_equal(n.agent.act(obs.astype(np.float32)), m.agent.act(obs.astype(np.float32)))
+        assert n.v_bar == m.v_bar
+    # resume: an interrupted run continues from the finished nodes without retraining them
+    meta = json.loads((tmp_path / "graph.json").read_text())
+    meta["nodes"] = meta["nodes"][:1]
+    (tmp_path / "graph.json").write_text(json.dumps(meta))
+    task.success_target = 2.0  # never satisfied: keep adding nodes up to max_nodes
+    resumed = relay.learn_relay_networks(task, tmp_path, seed=0, resume=True, log=lambda *_: None)
+    assert len(resumed) == 2
+    np.testing.assert_array_equal(resumed[0].agent.act(obs.astype(np.float32)),
+                                  graph[0].agent.act(obs.astype(np.float32)))
+
+
+def test_resume_is_the_same_as_an_uninterrupted_run(tmp_path):
+    task = small_task(success_target=2.0)
+    full = relay.learn_relay_networks(task, tmp_path / "a", seed=3, log=lambda *_: None)
+    relay.learn_relay_networks(task, tmp_path / "b", seed=3, max_nodes=1, log=lambda *_: None)
+    resumed = relay.learn_relay_networks(task, tmp_path / "b", seed=3, resume=True, log=lambda *_: None)
+    assert [n.v_bar for n in full] == [n.v_bar for n in resumed]
+    np.testing.assert_allclose(full[1].mu, resumed[1].mu)
+
+
+def test_corrupt_or_mismatched_checkpoint_is_a_one_line_error(tmp_path):
+    task = small_task()
+    relay.save_graph(task, [relay.Node(task.mu_rho0, task.sigma_rho0, None, Agent(5, 1, (8, 8)), 1.0, t0=True)],
+                     tmp_path, seed=0)
+    with pytest.raises(relay.RelayError, match="--seed 0"):
+        relay.load_graph(task, tmp_path, seed=1)
+    (tmp_path / "node_0.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(relay.RelayError, match="not a readable agent checkpoint"):
+        relay.load_graph(task, tmp_path)
+    (tmp_path / "graph.json").write_text("{broken")
+    with pytest.raises(relay.RelayError, match="corrupt"):
+        relay.load_graph(task, tmp_path)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["nonsense"], "invalid choice"),
+    (["cartpole", "--seed", "-1"], "--seed must be >= 0"),
+    (["cartpole", "--seed", "x"], "--seed must be an integer"),
+    (["cartpole", "--episodes", "0"], "--episodes must be >= 1"),
+    (["cartpole", "--evaluate", "/nonexistent/run"], "does not exist"),
+])
+def test_cli_rejects_bad_input_with_exit_code_2(args, message):
+    p = run_cli(*args)
+    assert p.returncode == 2
+    assert message in p.stderr and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
+
+
+def test_cli_evaluate_reports_a_corrupt_run_folder_in_one_line(tmp_path):
+    (tmp_path / "graph.json").write_text("[1, 2")
+    p = run_cli("cartpole", "--evaluate", str(tmp_path))
+    assert p.returncode == 2 and "corrupt" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_cli_evaluate_reproduces_its_numbers(tmp_path):
+    task = relay.cartpole_task()
+    torch.manual_seed(0)
+    relay.save_graph(task, [relay.Node(task.mu_rho0, task.sigma_rho0, None, Agent(5, 1, (8, 8)), 1.0, t0=True)],
+                     tmp_path, seed=0)
+    a = run_cli("cartpole", "--evaluate", str(tmp_path), "--episodes", "3")
+    b = run_cli("cartpole", "--evaluate", str(tmp_path), "--episodes", "3")
+    assert a.returncode == 0 and "success from rho" in a.stdout and a.stdout == b.stdout
+
+
+# ------------------------------------------------------------------ a user's own gymnasium env
+def pendulum_task() -> relay.Task:
+    """The README's example: a Task for gymnasium's Pendulum-v1, an env this project did not write."""
+    def reset_to(env, state, seed=None):
+        env.reset(seed=seed)
+        env.unwrapped.state = np.array(state, dtype=np.float64)  # Pendulum's state is [theta, theta_dot]
+        return np.array([math.cos(state[0]), math.sin(state[0]), state[1]], np.float32)
+
+    return relay.Task(
+        name="pendulum", make_env=lambda: gym.make("Pendulum-v1"),
+        obs_of_state=lambda s, xp=np: xp.stack([xp.cos(s[..., 0]), xp.sin(s[..., 0]), s[..., 1]], -1),
+        reset_to=reset_to,
+        mu_rho=np.array([math.pi, 0.0]), sigma_rho=np.array([0.1, 0.1]),
+        mu_rho0=np.zeros(2), sigma_rho0=np.array([0.3, 0.5]), sigma_node=np.array([0.3, 0.5]),
+        state_low=np.array([-4.0, -8.0]), state_high=np.array([4.0, 8.0]),
+        success=lambda obs, failed: bool(np.all(obs[-20:, 0] > 0.95)),
+        ppo=PPOConfig(n_envs=2, n_steps=64, epochs=2, hidden=(16, 16)),
+        root_steps=256, node_steps=256, node_eval_every=2, node_eval_episodes=2, eval_episodes=4,
+        threshold_samples=8, regression_episodes=2, max_nodes=2)
+
+
+def test_a_task_for_a_gymnasium_env_we_did_not_write(tmp_path):
+    task = pendulum_task()
+    graph = relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda *_: None)
+    assert len(graph) >= 1 and (tmp_path / "node_0.pt").exists()
+    ev = relay.evaluate(task, graph, seed=0, n=2)
+    assert ev.lengths.tolist() == [200, 200]
