@@ -110,12 +110,14 @@ def cartpole_task() -> Task:
         constraint=envs.CartpoleSwingUp.constraint,
         # state [x, theta, x_dot, theta_dot]; theta = 0 upright, pi hanging
         mu_rho=np.array([0.0, pi, 0.0, 0.0]), sigma_rho=np.array([0.05, 0.05, 0.05, 0.05]),
-        mu_rho0=np.zeros(4), sigma_rho0=np.array([0.2, 0.5, 0.3, 0.8]),
-        sigma_node=np.array([0.2, 0.5, 0.5, 1.0]),
+        # wide start distributions: a node's good zone lies inside the region it trained on,
+        # so the width of rho_k sets how far each Eq. 3 step can reach
+        mu_rho0=np.zeros(4), sigma_rho0=np.array([0.3, 0.8, 0.5, 1.5]),
+        sigma_node=np.array([0.3, 0.8, 0.5, 1.5]),
         state_low=np.array([-1.8, -4.0, -5.0, -10.0]), state_high=np.array([1.8, 4.0, 5.0, 10.0]),
         root_termination=lambda obs: obs[:, 1] < 0.0,  # pole below horizontal (Appendix B.1)
         success=cartpole_success,
-        root_steps=100_000, node_steps=300_000,
+        root_steps=200_000, node_steps=300_000, node_success=0.85,
     )
 
 
@@ -136,6 +138,7 @@ class Node:
     samples: int = 0  # PPO training samples
     seconds: float = 0.0  # wall time to train this node, threshold included
     t0: bool = False  # trained under the root's T_0 (Alg. 1's root; not the ONE baseline)
+    zone: np.ndarray | None = None  # Alg. 3's sampled starts with V_k > V-bar_k: Eq. 3's search starts
 
 
 def _uses_t0(node: Node) -> bool:
@@ -318,11 +321,13 @@ def appendix_d_w(v_good: np.ndarray, mu_k: np.ndarray, mu_rho: np.ndarray) -> fl
 
 def next_mu_rho(V: Callable[[torch.Tensor], torch.Tensor], v_bar: float, x0: np.ndarray, mu_rho: np.ndarray,
                 w: float, constraint: Callable | None = None, bounds=None) -> tuple[np.ndarray, dict]:
-    """Solve Eq. 3 with scipy SLSQP from x0, Jacobians by torch autograd.
+    """Solve Eq. 3 with scipy SLSQP, Jacobians by torch autograd.
 
     V maps a state tensor (d,) to a scalar tensor; constraint maps (d,) to (m,), >= 0 valid.
-    The objective is divided by |V-bar| + 1 so SLSQP sees numbers near 1 whatever the
-    scale of the returns (the argmin is unchanged).
+    x0 is one start (d,) or several (n, d): SLSQP is local, so we run it from each and keep
+    the feasible answer with the lowest objective (the argmin of Eq. 3 is global). The
+    objective is divided by |V-bar| + 1 so SLSQP sees numbers near 1 whatever the scale of
+    the returns (the argmin is unchanged).
     """
     scale = abs(v_bar) + 1.0
     mu_t = torch.as_tensor(mu_rho, dtype=torch.float64)
@@ -344,14 +349,22 @@ def next_mu_rho(V: Callable[[torch.Tensor], torch.Tensor], v_bar: float, x0: np.
     if constraint is not None:
         c_fn = with_grad(lambda s: constraint(s, torch))  # C(s) >= 0
         cons.append({"type": "ineq", "fun": lambda x: c_fn(x)[0], "jac": lambda x: c_fn(x)[1]})
-    res = scipy.optimize.minimize(objective, np.asarray(x0, float), jac=True, method="SLSQP", constraints=cons,
-                                  bounds=bounds, options={"maxiter": 500, "ftol": 1e-9})
-    x = res.x
-    info = {"success": bool(res.success), "message": str(res.message), "nit": int(res.nit),
-            "v": float(V(torch.as_tensor(x)).detach()),
-            "objective_start": float(objective(np.asarray(x0, float))[0] * scale),
-            "objective_end": float(objective(x)[0] * scale)}
-    return x, info
+
+    def violation(x):  # 0 when every constraint holds (to 1e-6 in scaled units)
+        return max(0.0, max(-float(np.min(c["fun"](x))) for c in cons) - 1e-6)
+
+    best = None
+    for start in np.atleast_2d(np.asarray(x0, float)):
+        res = scipy.optimize.minimize(objective, start, jac=True, method="SLSQP", constraints=cons,
+                                      bounds=bounds, options={"maxiter": 500, "ftol": 1e-6})
+        key = (violation(res.x), float(objective(res.x)[0]))
+        if best is None or key < best[0]:
+            best = (key, res, start)
+    (viol, obj), res, start = best
+    info = {"success": bool(res.success) and viol == 0.0, "message": str(res.message), "nit": int(res.nit),
+            "starts": len(np.atleast_2d(x0)), "v": float(V(torch.as_tensor(res.x)).detach()),
+            "objective_start": float(objective(start)[0] * scale), "objective_end": obj * scale}
+    return res.x, info
 
 
 def value_of_state(task: Task, node: Node) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -462,6 +475,7 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
     obs, targets = regression_targets(task, node, ro)
     before, after = fit_value(agent, obs, targets, seed=seed)
     node.v_bar, th = compute_threshold(task, graph, k, seed + 4)
+    node.zone = th["starts"][th["v"] > node.v_bar]
     node.w = task.w if task.w is not None else appendix_d_w(th["v"][th["good"]] if th["good"].any() else th["v"],
                                                               node.mu, task.mu_rho)
     node.seconds = time.perf_counter() - t0
@@ -483,6 +497,14 @@ def regression_targets(task: Task, node: Node, ro: Rollouts) -> tuple[np.ndarray
         X.append(obs[:-1])
         Y.append(out)
     return np.concatenate(X), np.concatenate(Y)
+
+
+def eq3_starts(task: Task, node: Node, n: int = 8) -> np.ndarray:
+    """Starting points of Eq. 3's search: mu_k and the n - 1 members of node k's sampled
+    good zone closest to mu_rho, (<= n, d)."""
+    zone = node.zone if node.zone is not None and len(node.zone) else np.zeros((0, len(node.mu)))
+    nearest = zone[np.argsort(np.sum((zone - task.mu_rho) ** 2, axis=1))[:n - 1]]
+    return np.vstack([node.mu[None], nearest])
 
 
 def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = False, max_nodes: int | None = None,
@@ -509,10 +531,10 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
             break
         # line 12: rho_{k+1} from Eq. 3, starting the search at mu_{rho_k}
         node = graph[k]
-        mu, info = next_mu_rho(value_of_state(task, node), node.v_bar, node.mu, task.mu_rho, node.w,
+        mu, info = next_mu_rho(value_of_state(task, node), node.v_bar, eq3_starts(task, node), task.mu_rho, node.w,
                                task.constraint, list(zip(task.state_low, task.state_high)))
         log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{k + 1} = {np.round(mu, 3).tolist()}  V_{k} = {info['v']:.1f} "
-            f"(V-bar {node.v_bar:.1f}), SLSQP: {info['message']}")
+            f"(V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}")
         # lines 11, 13-17: train pi_{k+1} on Eq. 4 under T_{k+1}, threshold, add node and edge
         train_node(task, graph, mu, task.sigma_node, k, node_seed(seed, k + 1), log)
         save_graph(task, graph, out, seed)
@@ -528,7 +550,8 @@ def save_graph(task: Task, graph: list[Node], out: Path, seed: int, name: str = 
     for k, n in enumerate(graph):
         n.agent.save(out / f"node_{k}.pt")
         nodes.append({"mu": n.mu.tolist(), "sigma": n.sigma.tolist(), "parent": n.parent, "v_bar": n.v_bar, "w": n.w,
-                      "samples": n.samples, "seconds": n.seconds, "t0": n.t0, "file": f"node_{k}.pt"})
+                      "samples": n.samples, "seconds": n.seconds, "t0": n.t0, "file": f"node_{k}.pt",
+                      "zone": None if n.zone is None else n.zone.tolist()})
     meta = {"task": task.name, "seed": seed, "state_dim": len(task.mu_rho), "nodes": nodes}
     tmp = out / (name + ".tmp")
     tmp.write_text(json.dumps(meta, indent=1))
@@ -552,11 +575,17 @@ def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "grap
     graph = []
     for m in nodes_meta:
         try:
-            agent = Agent.load(Path(out) / m["file"])
+            file = Path(out) / m["file"]
+            node = Node(np.array(m["mu"], float), np.array(m["sigma"], float), m["parent"], None, float(m["v_bar"]),
+                        m["w"], int(m["samples"]), float(m["seconds"]), bool(m.get("t0", False)),
+                        None if m.get("zone") is None else np.array(m["zone"], float).reshape(-1, len(m["mu"])))
+        except (KeyError, TypeError, ValueError) as e:
+            raise RelayError(f"{path}: corrupt node entry ({type(e).__name__}: {e})") from None
+        try:
+            node.agent = Agent.load(file)
         except ValueError as e:
             raise RelayError(str(e)) from None
-        graph.append(Node(np.array(m["mu"]), np.array(m["sigma"]), m["parent"], agent, float(m["v_bar"]), m["w"],
-                          int(m["samples"]), float(m["seconds"]), bool(m.get("t0", False))))
+        graph.append(node)
     env = task.make_env()
     if graph and graph[0].agent.obs_dim != env.observation_space.shape[0]:
         raise RelayError(f"{path}: the saved policies observe {graph[0].agent.obs_dim} numbers, "

@@ -202,6 +202,17 @@ def test_eq3_slsqp_satisfies_constraints_and_lowers_the_objective():
     np.testing.assert_allclose(mu, [math.sqrt(3), 1.0], atol=1e-4)
 
 
+def test_eq3_multistart_keeps_the_best_feasible_answer():
+    # two good zones: around 0 (V >= 6 within radius 2) and around (4, 0) (radius 1); mu_rho = (6, 0)
+    V = lambda s: torch.maximum(10.0 - (s ** 2).sum(), 7.0 - ((s - torch.tensor([4.0, 0.0], dtype=s.dtype)) ** 2).sum())
+    mu_rho = np.array([6.0, 0.0])
+    local, _ = relay.next_mu_rho(V, 6.0, np.array([0.1, 0.1]), mu_rho, w=1.0)
+    both, info = relay.next_mu_rho(V, 6.0, np.array([[0.1, 0.1], [4.0, 0.5]]), mu_rho, w=1.0)
+    assert np.linalg.norm(local) == pytest.approx(2.0, abs=1e-3)  # a local answer: the near zone's edge
+    np.testing.assert_allclose(both, [5.0, 0.0], atol=1e-3)  # the far zone's edge is closer to mu_rho
+    assert info["starts"] == 2 and info["success"]
+
+
 def test_eq3_differentiates_through_a_real_value_network():
     task = relay.cartpole_task()
     node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), t0=True)
