@@ -427,7 +427,8 @@ def node_seed(seed: int, k: int) -> int:
 
 
 def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray, parent: int | None, seed: int,
-               log=print, budget: int | None = None, label: str | None = None, uses_t0: bool = True) -> Node:
+               log=print, budget: int | None = None, label: str | None = None, uses_t0: bool = True,
+               early_stop: bool = True) -> Node:
     """PolicySearch (Alg. 1 lines 5/14), the additional value regression, ComputeThreshold (lines 6/15).
 
     Appends the node to `graph` (while training, so that the hook sees it) and returns it."""
@@ -460,7 +461,7 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
         rate = execute(task, graph, starts, seed + 2, start_node=k).success.mean()
         streak[0] = streak[0] + 1 if rate >= task.node_success else 0
         log(f"{line}  chain success from rho_{k} {100 * rate:5.1f}%")
-        return streak[0] >= 2
+        return early_stop and streak[0] >= 2
 
     try:
         ppo.learn(budget, callback)
@@ -511,8 +512,8 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
                          log=print) -> list[Node]:
     """Alg. 1. Checkpoints every finished node in `out`; resumes from there if asked."""
     max_nodes = max_nodes or task.max_nodes
-    graph = load_graph(task, out, seed) if resume else []
-    if resume and graph:
+    graph = load_graph(task, out, seed) if resume and (out / "graph.json").exists() else []
+    if resume:
         log(f"resuming from {len(graph)} finished node(s) in {out}")
     out.mkdir(parents=True, exist_ok=True)
     if not graph:  # lines 2-8: the root from rho_0
@@ -601,7 +602,7 @@ def train_one(task: Task, samples: int, seed: int, log=print) -> list[Node]:
     one-node graph so that `evaluate` runs it."""
     graph: list[Node] = []
     train_node(task, graph, task.mu_rho, task.sigma_rho, None, node_seed(seed, 99), log, budget=samples,
-               label="ONE", uses_t0=False)
+               label="ONE", uses_t0=False, early_stop=False)
     return graph
 
 
