@@ -449,10 +449,14 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
     streak = [0]
     eval_rng = np.random.default_rng(seed + 1)
 
+    ended_by = "hand-over" if parent is not None else "T0-end" if node.t0 else ""
+    rho_name = f"rho_{k}" if node.t0 or parent is not None else "rho"
+
     def callback(info):
         line = (f"[{label}] update {info['update']:3d}/{info['n_updates']}  samples {info['samples']:8,d}  "
-                f"return {info['mean_return']:10.1f}  {'hand-over' if parent is not None else 'T0-end':>9} "
-                f"{100 * info['hook_end_rate']:5.1f}%  {info['steps_per_s']:6.0f} steps/s")
+                f"return {info['mean_return']:10.1f}  "
+                + (f"{ended_by:>9} {100 * info['hook_end_rate']:5.1f}%  " if ended_by else "")
+                + f"{info['steps_per_s']:6.0f} steps/s")
         if info["update"] % task.node_eval_every:
             if info["update"] % 5 == 0:
                 log(line)
@@ -460,7 +464,7 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
         starts = task.sample_states(node.mu, node.sigma, task.node_eval_episodes, eval_rng)
         rate = execute(task, graph, starts, seed + 2, start_node=k).success.mean()
         streak[0] = streak[0] + 1 if rate >= task.node_success else 0
-        log(f"{line}  chain success from rho_{k} {100 * rate:5.1f}%")
+        log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%")
         return early_stop and streak[0] >= 2
 
     try:
