@@ -63,12 +63,13 @@ class RunningMeanStd(nn.Module):
         self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
 
     def update(self, x: np.ndarray):
-        x = torch.as_tensor(x, dtype=torch.float64)
-        b_mean, b_var, b = x.mean(0), x.var(0, unbiased=False), x.shape[0]
-        delta, tot = b_mean - self.mean, self.count + b
-        self.mean += delta * b / tot
-        self.var.copy_((self.var * self.count + b_var * b + delta ** 2 * self.count * b / tot) / tot)
-        self.count += b
+        # numpy views of the buffers: per-step updates stay cheap (torch ops on tiny arrays are not)
+        mean, var, count = self.mean.numpy(), self.var.numpy(), self.count.numpy()
+        b_mean, b_var, b = x.mean(0), x.var(0), x.shape[0]
+        delta, tot = b_mean - mean, count + b
+        var[...] = (var * count + b_var * b + delta ** 2 * count * b / tot) / tot
+        mean += delta * b / tot
+        count += b
 
 
 def mlp(sizes: Sequence[int], out_scale: float) -> nn.Sequential:
@@ -153,6 +154,11 @@ def gae(rewards, values, next_values, dones, gamma: float, lam: float):
     return adv, adv + values
 
 
+def gaussian_log_prob(u: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """log N(a; mean, diag(std^2)) summed over action dims, from u = (a - mean) / std: (B, A) -> (B,)."""
+    return (-0.5 * u ** 2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
+
+
 def _check_finite(name: str, x):
     if not np.all(np.isfinite(x)):
         raise NonFiniteError(f"non-finite {name} (NaN or inf) during PPO training")
@@ -178,7 +184,8 @@ class PPO:
         self.act_low, self.act_high = space.low, space.high
         obs_dim, act_dim = self.envs[0].observation_space.shape[0], space.shape[0]
         self.agent = agent or Agent(obs_dim, act_dim, config.hidden, config.init_log_std, config.obs_clip)
-        self.opt = torch.optim.Adam(self.agent.parameters(), lr=config.lr, eps=1e-5)
+        self.params = list(self.agent.parameters())
+        self.opt = torch.optim.Adam(self.params, lr=config.lr, eps=1e-5, fused=True)
         self.gen = torch.Generator().manual_seed(seed)
         self.obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(self.envs)]).astype(np.float32)
         self.ret_rms = RunningMeanStd(())
@@ -197,7 +204,7 @@ class PPO:
         T = cfg.n_steps
         z_b = np.zeros((T, N, self.obs.shape[1]), np.float32)
         act_b = np.zeros((T, N, self.act_low.shape[0]), np.float32)
-        logp_b, rew_b, done_b, val_b, nval_b = (np.zeros((T, N), np.float32) for _ in range(5))
+        logp_b, rew_b, done_b, val_b = (np.zeros((T, N), np.float32) for _ in range(4))
         finished = []  # (return, length, ended_by_hook) of episodes that ended
         std = torch.exp(agent.log_std.detach())
         for t in range(T):
@@ -206,8 +213,9 @@ class PPO:
             with torch.no_grad():
                 z = agent.normalize(torch.as_tensor(self.obs))
                 mean, v = agent.pi(z), agent.v(z).squeeze(-1)
-                a = mean + std * torch.randn(mean.shape, generator=self.gen)
-                logp = torch.distributions.Normal(mean, std).log_prob(a).sum(-1)
+                noise = torch.randn(mean.shape, generator=self.gen)
+                a = mean + std * noise
+                logp = gaussian_log_prob(noise, agent.log_std.detach())
             a_np = a.numpy()
             clipped = np.clip(a_np, self.act_low, self.act_high)
             next_obs = np.empty_like(self.obs)
@@ -230,17 +238,18 @@ class PPO:
                 self.ret_rms.update(self.disc_ret[:, None].reshape(-1))
                 agent.ret_std.fill_(float(np.sqrt(self.ret_rms.var) + 1e-8))
             scaled = rew / float(agent.ret_std)
-            nv = self._values(next_obs)
-            # a time-limit cut is not a death: bootstrap with gamma * V(s_T) (REFERENCE.md)
-            scaled = scaled + np.where(trunc, cfg.gamma * nv, 0.0)
+            if trunc.any():  # a time-limit cut is not a death: bootstrap with gamma * V(s_T) (REFERENCE.md)
+                scaled[trunc] += cfg.gamma * self._values(next_obs[trunc])
             done = term | trunc
             z_b[t], act_b[t], logp_b[t], val_b[t] = z.numpy(), a_np, logp.numpy(), v.numpy()
-            rew_b[t], done_b[t], nval_b[t] = scaled, done, nv
+            rew_b[t], done_b[t] = scaled, done
             for i in np.flatnonzero(done):
                 finished.append((self.ep_ret[i], self.ep_len[i], bool(hooked[i])))
                 self.ep_ret[i], self.ep_len[i], self.disc_ret[i] = 0.0, 0, 0.0
                 next_obs[i] = self.envs[i].reset()[0]
             self.obs = next_obs
+        # V(s_{t+1}) for GAE: the next step's value (where the episode went on), V of the last obs at the end
+        nval_b = np.concatenate([val_b[1:], self._values(self.obs)[None]])
         self.samples += T * N
         return (z_b, act_b, logp_b, rew_b, done_b, val_b, nval_b), finished
 
@@ -262,24 +271,23 @@ class PPO:
             for start in range(0, B, cfg.minibatch):
                 idx = perm[start:start + cfg.minibatch]
                 mean, v = agent.pi(z[idx]), agent.v(z[idx]).squeeze(-1)
-                dist = torch.distributions.Normal(mean, torch.exp(agent.log_std))
-                logp = dist.log_prob(act[idx]).sum(-1)
+                logp = gaussian_log_prob((act[idx] - mean) / torch.exp(agent.log_std), agent.log_std)
                 a = adv_t[idx]
                 a = (a - a.mean()) / (a.std() + 1e-8)
                 # L_clip = E[min(ratio * A, clip(ratio, 1 - eps, 1 + eps) * A)]
                 ratio = torch.exp(logp - logp_old[idx])
                 pg_loss = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a).mean()
                 v_loss = 0.5 * ((v - ret_t[idx]) ** 2).mean()
-                ent = dist.entropy().sum(-1).mean()
+                ent = (agent.log_std + 0.5 * np.log(2 * np.pi * np.e)).sum()  # Gaussian entropy, state-independent
                 loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * ent
                 if not torch.isfinite(loss):
                     raise NonFiniteError("non-finite loss (NaN or inf) during PPO training")
                 self.opt.zero_grad()
                 loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
+                nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
                 self.opt.step()
-                stats.append((pg_loss.item(), v_loss.item()))
-        pg, vl = np.mean(stats, 0)
+                stats.append(torch.stack([pg_loss.detach(), v_loss.detach()]))
+        pg, vl = torch.stack(stats).mean(0).tolist()
         return {"pg_loss": pg, "v_loss": vl}
 
     def learn(self, total_steps: int, callback: Callable[[dict], bool] | None = None) -> "PPO":

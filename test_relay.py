@@ -324,7 +324,7 @@ class Bandit(gym.Env):
     action_space = gym.spaces.Box(-2, 2, (1,), np.float32)
 
     def __init__(self, nan_at=None):
-        self.nan_at, self.t = nan_at, 0
+        self.nan_at, self.t, self.stepped_obs = nan_at, 0, []
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -336,6 +336,7 @@ class Bandit(gym.Env):
         r = -float((a[0] - self.target[0]) ** 2)
         self.target = self.np_random.uniform(-1, 1, 1).astype(np.float32)
         obs = self.target if self.nan_at is None or self.t < self.nan_at else np.array([np.nan], np.float32)
+        self.stepped_obs.append(obs)
         return obs, r, False, False, {}
 
 
@@ -345,7 +346,11 @@ def test_truncation_is_bootstrapped_with_v_and_termination_is_not():
     z, act, logp, rew, done, val, nval = ppo.rollout()[0]  # norm_obs=False: z is the raw target
     assert done.sum() == 4  # steps 5 and 10 of each env are time-limit cuts
     raw = -(np.clip(act[..., 0], -2, 2) - z[..., 0]) ** 2
-    np.testing.assert_allclose(rew, raw + 0.99 * nval * done, rtol=1e-5, atol=1e-5)
+    final = np.stack([e.unwrapped.stepped_obs for e in ppo.envs], 1)  # (T, N, 1): obs each step returned
+    with torch.no_grad():
+        v_final = ppo.agent.v(torch.as_tensor(final)).squeeze(-1).numpy()  # V(s_T) before the reset
+    np.testing.assert_allclose(rew, raw + 0.99 * v_final * done, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(nval[:-1][done[:-1] == 0], val[1:][done[:-1] == 0])  # V(s_t+1) where it went on
     # GAE treats the cut as the end: nothing beyond it leaks into the advantage
     adv, _ = gae(rew, val, nval, done, 0.99, 0.95)
     t, n = np.argwhere(done == 1)[0]
