@@ -88,6 +88,7 @@ class Task:
     eval_episodes: int = 100
     threshold_samples: int = 100  # M of Alg. 3
     regression_episodes: int = 64  # rollouts for the additional value regression
+    obs_names: list[str] | None = None  # axis labels of the rollout plot
 
     def sample_states(self, mu, sigma, n: int, rng: np.random.Generator) -> np.ndarray:
         """n states from N(mu, diag(sigma^2)), clipped to the state box, (n, d)."""
@@ -116,7 +117,7 @@ def cartpole_task() -> Task:
         sigma_node=np.array([0.3, 0.8, 0.5, 1.5]),
         state_low=np.array([-1.8, -4.0, -5.0, -10.0]), state_high=np.array([1.8, 4.0, 5.0, 10.0]),
         root_termination=lambda obs: obs[:, 1] < 0.0,  # pole below horizontal (Appendix B.1)
-        success=cartpole_success,
+        success=cartpole_success, obs_names=["x [m]", "cos th", "sin th", "x' [m/s]", "th' [rad/s]"],
         root_steps=200_000, node_steps=300_000, node_success=0.85,
     )
 
@@ -193,7 +194,7 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, star
         active = _hand_over(graph, active, obs)
     alive = np.ones(B, bool)
     ret, disc, failed, handed = np.zeros(B), np.zeros(B), np.zeros(B, bool), np.zeros(B, bool)
-    obs_hist, act_hist, rew_hist = [[o] for o in obs], [[a] for a in active], [[] for _ in range(B)]
+    obs_hist, act_hist, rew_hist = [[o.copy()] for o in obs], [[a] for a in active], [[] for _ in range(B)]
     hook = relay_hook(task, graph, start_node) if single_node else None
     t = 0
     while alive.any():
@@ -613,6 +614,38 @@ def train_one(task: Task, samples: int, seed: int, log=print) -> list[Node]:
 # ---------------------------------------------------------------------------------------
 # CLI
 # ---------------------------------------------------------------------------------------
+def plot_rollouts(ro: Rollouts, path: Path, n: int = 5, obs_names: list[str] | None = None) -> bool:
+    """PNG of the first n evaluation rollouts: each observation entry over time, coloured
+    by the node in control, so the hand-overs are visible. False if matplotlib is missing."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    obs_dim = ro.obs[0].shape[1]
+    fig, axes = plt.subplots(obs_dim, 1, figsize=(8, 1.6 * obs_dim), sharex=True)
+    colours = plt.get_cmap("tab10")
+    for i in range(min(n, len(ro.obs))):
+        o, act = ro.obs[i], ro.active[i]
+        for d, ax in enumerate(np.atleast_1d(axes)):
+            for k in np.unique(act):  # one segment colour per node; NaN breaks the line elsewhere
+                y = np.where(act == k, o[:, d], np.nan)
+                ax.plot(np.arange(len(o)), y, color=colours(int(k) % 10), lw=1)
+            ax.set_ylabel(obs_names[d] if obs_names else f"obs[{d}]")
+    np.atleast_1d(axes)[-1].set_xlabel("step")
+    handles = {}
+    for i in range(min(n, len(ro.obs))):
+        for k in np.unique(ro.active[i]):
+            handles[int(k)] = plt.Line2D([], [], color=colours(int(k) % 10), label=f"node {k} in control")
+    fig.legend(handles=[handles[k] for k in sorted(handles)], loc="upper right", fontsize=8)
+    fig.suptitle(f"{min(n, len(ro.obs))} rollouts of the relay graph from rho")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True
+
+
 def summary(task: Task, graph: list[Node], ev: Rollouts, seed: int, wall: float) -> dict:
     return {"task": task.name, "seed": seed, "nodes": len(graph), "samples": int(sum(n.samples for n in graph)),
             "wall_seconds": round(wall, 1), "success_rate": float(ev.success.mean()),
@@ -674,6 +707,8 @@ def main(argv=None) -> int:
             graph = load_graph(task, args.evaluate)
             ev = evaluate(task, graph, args.seed + 7)
             print_summary(summary(task, graph, ev, args.seed, sum(n.seconds for n in graph)))
+            if plot_rollouts(ev, args.evaluate / "rollouts.png", obs_names=task.obs_names):
+                print(f"rollout plot: {args.evaluate / 'rollouts.png'}")
             return 0
         if args.baseline == "one":
             samples = args.samples
@@ -699,7 +734,8 @@ def main(argv=None) -> int:
         s["method"] = "AUTO"
         (out / "summary.json").write_text(json.dumps(s, indent=1))
         print_summary(s)
-        print(f"graph and summary saved in {out}/")
+        plotted = plot_rollouts(ev, out / "rollouts.png", obs_names=task.obs_names)
+        print(f"graph and summary saved in {out}/" + (" (and rollouts.png)" if plotted else ""))
         return 0
     except RelayError as e:
         print(f"relay.py: error: {e}", file=sys.stderr)

@@ -502,3 +502,25 @@ def test_a_task_for_a_gymnasium_env_we_did_not_write(tmp_path):
     assert len(graph) >= 1 and (tmp_path / "node_0.pt").exists()
     ev = relay.evaluate(task, graph, seed=0, n=2)
     assert ev.lengths.tolist() == [200, 200]
+
+
+def test_rollout_plot_is_written(tmp_path):
+    pytest.importorskip("matplotlib")
+    task = relay.cartpole_task()
+    graph = two_node_graph(task, 0.0)
+    graph[0].v_bar = float(relay.value(graph[0], task.obs_of_state(np.array([[0, 1.0, 0, 0]])).astype(np.float32))[0])
+    ro = relay.execute(task, graph, np.array([[0, 1.5, 0, -6.0]]), seed=0, start_node=1)
+    assert relay.plot_rollouts(ro, tmp_path / "r.png", obs_names=task.obs_names)
+    assert (tmp_path / "r.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_rollouts_record_the_start_observation_and_every_step():
+    task = relay.cartpole_task()
+    graph = two_node_graph(task, v_bar=1e9)
+    starts = np.array([[0.1, 0.2, 0.0, 0.0], [-0.3, 2.5, 0.5, 1.0]])
+    for single in (False, True):
+        ro = relay._rollouts(task, graph, starts, 0, 1, single_node=single)
+        np.testing.assert_allclose(ro.start_obs, task.obs_of_state(starts), atol=1e-6)  # Alg. 3 needs V(s_i) of the start
+        for o, r, a in zip(ro.obs, ro.rewards, ro.active):
+            assert len(o) == len(r) + 1 == len(a)
+            assert not np.allclose(o[0], o[-1])
