@@ -115,7 +115,8 @@ def cartpole_task() -> Task:
         # so the width of rho_k sets how far each Eq. 3 step can reach
         mu_rho0=np.zeros(4), sigma_rho0=np.array([0.3, 0.8, 0.5, 1.5]),
         sigma_node=np.array([0.3, 0.8, 0.5, 1.5]),
-        state_low=np.array([-1.8, -4.0, -5.0, -10.0]), state_high=np.array([1.8, 4.0, 5.0, 10.0]),
+        # |x| <= 0.5: otherwise Eq. 3 lowers V most cheaply by pushing the cart towards the track end
+        state_low=np.array([-0.5, -4.0, -5.0, -10.0]), state_high=np.array([0.5, 4.0, 5.0, 10.0]),
         root_termination=lambda obs: obs[:, 1] < 0.0,  # pole below horizontal (Appendix B.1)
         success=cartpole_success, obs_names=["x [m]", "cos th", "sin th", "x' [m/s]", "th' [rad/s]"],
         root_steps=200_000, node_steps=300_000, node_success=0.85,
