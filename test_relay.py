@@ -217,7 +217,7 @@ def test_eq3_differentiates_through_a_real_value_network():
     task = relay.cartpole_task()
     node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), t0=True)
     V = relay.value_of_state(task, node)
-    v_bar = float(V(torch.tensor([0.0, 0.5, 0.0, 0.0], dtype=torch.float64)))
+    v_bar = float(V(torch.tensor([0.0, 0.5, 0.0, 0.0], dtype=torch.float64)).detach())
     mu, info = relay.next_mu_rho(V, v_bar, np.zeros(4), task.mu_rho, w=1.0, constraint=task.constraint,
                                  bounds=list(zip(task.state_low, task.state_high)))
     assert abs(mu[1]) == pytest.approx(0.5, abs=1e-3)  # V depends only on cos(theta): |theta| = 0.5 boundary
