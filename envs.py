@@ -14,6 +14,7 @@ Networks" (CoRL 2018); model numbers are from ../shared/REFERENCE.md.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -224,4 +225,343 @@ class CartpoleSwingUp(gym.Env):
             self._screen = None
 
 
+# ---------------------------------------------------------------------------------------------
+# Planar robots: a torso with a tree of capsule links on hinges, as data (Link), one builder
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Link:
+    """One capsule of a planar robot, described in the standing pose (world metres).
+
+    a, b: the capsule's end points; radius; mass (kg); parent: index of the parent link
+    (-1 for the torso); anchor: the hinge to the parent; limits (rad, counter-clockwise
+    child-minus-parent angle); gear: N m of torque at action 1.
+    """
+    name: str
+    a: tuple
+    b: tuple
+    radius: float
+    mass: float
+    parent: int = -1
+    anchor: tuple = (0.0, 0.0)
+    limits: tuple = (0.0, 0.0)
+    gear: float = 0.0
+
+
+class PlanarRobot(gym.Env):
+    """Base of the pymunk hopper (and later walkers): everything but the link table.
+
+    State s = [x, y, theta, q_1..q_J, x_dot, y_dot, theta_dot, q_dot_1..q_dot_J]: the torso's
+    centre, its angle and the hinge angles, all angles counter-clockwise positive (pymunk's
+    convention; Gym's MuJoCo hopper measures them clockwise, so ours are the negatives of
+    Gym's). The observation is the state without x (paper Appendix B.2).
+    """
+
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 125}
+    links: tuple = ()
+    dt = 0.008  # s per action: 4 physics steps of 2 ms (REFERENCE.md)
+    substeps = 8  # pymunk steps of 1 ms per action: 2 per 2 ms physics step
+    joint_damping = 1.0  # N m s / rad, as MuJoCo's hopper file
+    alive_bonus = 1.0  # kappa
+    root_height = (0.7, 1.8)  # root-node termination bounds of the torso height (m) ...
+    root_angle = 0.8  # ... and of |theta| (rad)
+
+    def __init__(self, render_mode: str | None = None, root_termination: bool = False):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.render_mode, self.root_termination = render_mode, root_termination
+        self.n_joints = len(self.links) - 1
+        act = np.ones(self.n_joints, np.float32)
+        self.action_space = spaces.Box(-act, act, dtype=np.float32)
+        obs_dim = 2 * (3 + self.n_joints) - 1
+        self.observation_space = spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        self.gears = np.array([l.gear for l in self.links[1:]])
+        self._build()
+        self._screen = None
+
+    # --- the pymunk model ----------------------------------------------------------------------
+    def _build(self):
+        self.space = pymunk.Space()
+        self.space.gravity = (0.0, -9.81)
+        self.space.collision_slop = 0.002  # the default 0.1 m lets bodies sink (REFERENCE.md)
+        ground = pymunk.Segment(self.space.static_body, (-1e4, 0.0), (1e4, 0.0), 0.0)
+        ground.friction = 0.9
+        self.space.add(ground)
+        self.bodies, self.joints = [], []
+        group = pymunk.ShapeFilter(group=1)  # a robot's own links do not collide
+        for link in self.links:
+            centre = ((link.a[0] + link.b[0]) / 2, (link.a[1] + link.b[1]) / 2)
+            a = (link.a[0] - centre[0], link.a[1] - centre[1])
+            b = (link.b[0] - centre[0], link.b[1] - centre[1])
+            body = pymunk.Body(link.mass, pymunk.moment_for_segment(link.mass, a, b, link.radius))
+            body.position = centre
+            shape = pymunk.Segment(body, a, b, link.radius)
+            shape.friction, shape.filter = 0.9, group
+            self.space.add(body, shape)
+            self.bodies.append(body)
+        for j, link in enumerate(self.links[1:], start=1):
+            parent, child = self.bodies[link.parent], self.bodies[j]
+            pivot = pymunk.PivotJoint(parent, child, link.anchor)
+            limit = pymunk.RotaryLimitJoint(parent, child, *link.limits)  # limits child.angle - parent.angle
+            for c in (pivot, limit):
+                c.error_bias = 1e-30  # correct joint drift fully each step (default ~1 %)
+            self.space.add(pivot, limit)
+            self.joints.append(pivot)
+        # standing-pose geometry, for setting states: body centres and hinge anchors
+        self._centre0 = np.array([b.position for b in self.bodies])
+        self._anchor0 = np.array([l.anchor for l in self.links])
+
+    @property
+    def state(self) -> np.ndarray:
+        torso = self.bodies[0]
+        q = [self.bodies[j].angle - self.bodies[l.parent].angle for j, l in enumerate(self.links) if j]
+        qd = [self.bodies[j].angular_velocity - self.bodies[l.parent].angular_velocity
+              for j, l in enumerate(self.links) if j]
+        return np.array([torso.position.x, torso.position.y, torso.angle, *q,
+                         torso.velocity.x, torso.velocity.y, torso.angular_velocity, *qd])
+
+    @classmethod
+    def _poses(cls, state, xp=np):
+        """Forward kinematics: per link (centre x, centre y, angle, omega, v_x, v_y) from a state.
+
+        Works on numpy arrays and torch tensors (..., state_dim); the velocities are those of
+        the link's centre of mass."""
+        n = len(cls.links) - 1
+        x, y, th = state[..., 0], state[..., 1], state[..., 2]
+        q, vx, vy, om, qd = (state[..., 3:3 + n], state[..., 3 + n], state[..., 4 + n], state[..., 5 + n],
+                             state[..., 6 + n:])
+        centre0 = [((l.a[0] + l.b[0]) / 2, (l.a[1] + l.b[1]) / 2) for l in cls.links]
+        poses = [(x, y, th, om, vx, vy)]
+        for j, l in enumerate(cls.links[1:], start=1):
+            px, py, pth, pom, pvx, pvy = poses[l.parent]
+            pc = centre0[l.parent]
+            rx, ry = l.anchor[0] - pc[0], l.anchor[1] - pc[1]  # parent centre -> hinge, standing pose
+            ax = px + xp.cos(pth) * rx - xp.sin(pth) * ry
+            ay = py + xp.sin(pth) * rx + xp.cos(pth) * ry
+            avx, avy = pvx - pom * (ay - py), pvy + pom * (ax - px)  # v + omega x r
+            th_j, om_j = pth + q[..., j - 1], pom + qd[..., j - 1]
+            cx, cy = centre0[j][0] - l.anchor[0], centre0[j][1] - l.anchor[1]  # hinge -> child centre
+            bx = ax + xp.cos(th_j) * cx - xp.sin(th_j) * cy
+            by = ay + xp.sin(th_j) * cx + xp.cos(th_j) * cy
+            poses.append((bx, by, th_j, om_j, avx - om_j * (by - ay), avy + om_j * (bx - ax)))
+        return poses
+
+    def _set_state(self, s):
+        for body, (cx, cy, th, om, vx, vy) in zip(self.bodies, self._poses(np.asarray(s, float))):
+            body.position, body.angle = (float(cx), float(cy)), float(th)
+            body.velocity, body.angular_velocity = (float(vx), float(vy)), float(om)
+            self.space.reindex_shapes_for_body(body)
+
+    @classmethod
+    def observation_of_state(cls, state, xp=np):
+        """The observation (the state without x), numpy or torch."""
+        return state[..., 1:]
+
+    @classmethod
+    def constraint(cls, state, xp=np):
+        """C(s) >= 0 of Eq. 3, (..., 2 * links + 2 * joints): every capsule end at or above the
+        ground (height minus radius) and every hinge inside its limits. Smooth in s."""
+        out = []
+        for l, (cx, cy, th, *_ ) in zip(cls.links, cls._poses(state, xp)):
+            hx, hy = (l.b[0] - l.a[0]) / 2, (l.b[1] - l.a[1]) / 2  # centre -> end b, standing pose
+            dy = xp.sin(th) * hx + xp.cos(th) * hy
+            out += [cy + dy - l.radius, cy - dy - l.radius]
+        n = len(cls.links) - 1
+        for j, l in enumerate(cls.links[1:]):
+            out += [state[..., 3 + j] - l.limits[0], l.limits[1] - state[..., 3 + j]]
+        return xp.stack(out, -1)
+
+    # --- gymnasium API -------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        if "state" in options:
+            s = np.asarray(options["state"], dtype=np.float64)
+            if s.shape != (len(self.state),) or not np.all(np.isfinite(s)):
+                raise ValueError(f"options['state'] must be {len(self.state)} finite numbers, got {s!r}")
+        else:
+            name = options.get("start", "standing")
+            starts = self.named_starts()
+            if name not in starts:
+                raise ValueError(f"options['start'] must be one of {sorted(starts)}, got {name!r}")
+            s = starts[name] + self.np_random.uniform(-0.005, 0.005, len(self.state))  # Gym's reset noise
+        self._build()  # a fresh space: no contact or solver state survives an episode
+        self._set_state(s)
+        return self._obs(), {}
+
+    def _obs(self):
+        return self.state[1:].astype(np.float32)
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.n_joints), -1.0, 1.0)
+        x_before = self.bodies[0].position.x
+        h = self.dt / self.substeps
+        pairs = [(self.bodies[l.parent], self.bodies[j]) for j, l in enumerate(self.links) if j]
+        for _ in range(self.substeps):  # pymunk zeroes torques after every step: set them each time
+            for (parent, child), tau_a in zip(pairs, self.gears * a):
+                tau = tau_a - self.joint_damping * (child.angular_velocity - parent.angular_velocity)
+                child.torque += tau  # +tau on the child, -tau on the parent
+                parent.torque -= tau
+            self.space.step(h)
+        s = self.state
+        theta = s[2]
+        x_dot = (s[0] - x_before) / self.dt
+        reward = x_dot - 1e-3 * float(a @ a) + 1.0 / (1.0 + abs(theta)) + self.alive_bonus
+        broken = not np.all(np.isfinite(s)) or np.abs(s).max() > 1e3  # always-on failure
+        terminated = broken or (self.root_termination and self.root_failed(s[None])[0])
+        if broken:
+            s = np.nan_to_num(s, nan=0.0, posinf=1e3, neginf=-1e3)
+        if self.render_mode == "human":
+            self.render()
+        return s[1:].astype(np.float32), reward, bool(terminated), False, {"x": s[0]}
+
+    @classmethod
+    def root_failed(cls, state) -> np.ndarray:
+        """The paper's root-node termination on states (B, d): torso height or tilt out of bounds."""
+        y, th = state[:, 1], state[:, 2]
+        return (y <= cls.root_height[0]) | (y >= cls.root_height[1]) | (np.abs(th) >= cls.root_angle)
+
+    _supine_cache: dict = {}
+
+    @classmethod
+    def named_starts(cls) -> dict:
+        """Named start states as data: 'standing' (Gym's start) and 'supine' (lying on its back,
+        settled at rest on the ground)."""
+        n = len(cls.links) - 1
+        standing = np.zeros(2 * (3 + n))
+        standing[1] = cls._centre_y0()
+        if cls not in cls._supine_cache:
+            cls._supine_cache[cls] = cls._settle(cls._supine_pose())
+        return {"standing": standing, "supine": cls._supine_cache[cls]}
+
+    @classmethod
+    def _centre_y0(cls):
+        return (cls.links[0].a[1] + cls.links[0].b[1]) / 2
+
+    @classmethod
+    def _supine_pose(cls):
+        """Lying on the back (theta = +90 deg: the front faces up), joints straight, ankles at
+        their limit, lifted so that nothing touches the ground."""
+        n = len(cls.links) - 1
+        s = np.zeros(2 * (3 + n))
+        s[2] = math.pi / 2
+        for j, l in enumerate(cls.links[1:]):
+            s[3 + j] = min(max(0.0, l.limits[0]), l.limits[1])
+        s[1] = 0.0
+        s[1] = 0.01 - float(cls.constraint(s[None])[0, :2 * len(cls.links)].min())
+        return s
+
+    @classmethod
+    def _settle(cls, s, seconds: float = 3.0):
+        env = cls()
+        env._build()
+        env._set_state(s)
+        for _ in range(int(seconds / env.dt)):
+            env.step(np.zeros(env.n_joints))
+        out = env.state
+        out[3 + n_j(cls):] = 0.0  # at rest
+        out[0] = 0.0
+        return out
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without render_mode; pass render_mode='rgb_array'")
+            return None
+        try:
+            import pygame
+        except ImportError as e:
+            raise gym.error.DependencyNotInstalled('pygame is needed to render: pip install -e ".[render]"') from e
+        W, H, scale = 500, 300, 120.0
+        if self._screen is None:
+            pygame.init()
+            if self.render_mode == "human":
+                pygame.display.init()
+                self._screen = pygame.display.set_mode((W, H))
+            else:
+                self._screen = pygame.Surface((W, H))
+        surf = pygame.Surface((W, H))
+        surf.fill((255, 255, 255))
+        cam = self.bodies[0].position.x
+        ground = H - 30
+
+        def px(p):
+            return int(W / 2 + (p[0] - cam) * scale), int(ground - p[1] * scale)
+
+        pygame.draw.line(surf, (0, 0, 0), (0, ground), (W, ground), 2)
+        for k in range(-3, 4):  # ticks every metre so forward motion is visible
+            gx = math.floor(cam) + k
+            pygame.draw.line(surf, (150, 150, 150), px((gx, 0)), px((gx, -0.1)), 1)
+        for body, shape in zip(self.bodies, [s for s in self.space.shapes if s.body is not self.space.static_body]):
+            a, b = body.local_to_world(shape.a), body.local_to_world(shape.b)
+            width = max(2, int(2 * shape.radius * scale))
+            pygame.draw.line(surf, (70, 110, 200), px(a), px(b), width)
+            for p in (a, b):
+                pygame.draw.circle(surf, (70, 110, 200), px(p), width // 2)
+        self._screen.blit(surf, (0, 0))
+        if self.render_mode == "human":
+            pygame.event.pump()
+            pygame.display.flip()
+            return None
+        return np.transpose(np.array(pygame.surfarray.pixels3d(self._screen)), (1, 0, 2)).copy()
+
+    def close(self):
+        if self._screen is not None:
+            import pygame
+            if self.render_mode == "human":
+                pygame.display.quit()
+            pygame.quit()
+            self._screen = None
+
+
+def n_j(cls) -> int:
+    return len(cls.links) - 1
+
+
+class Hopper(PlanarRobot):
+    """
+    ## Description
+    The 2-D one-legged hopper of Gym/MuJoCo (paper Appendix B.2) rebuilt in pymunk: torso,
+    thigh, leg and foot capsules on hip, knee and ankle hinges. The task is to move forward
+    (+x) fast; the paper's version starts lying on its back (`options={"start": "supine"}`).
+
+    ## Action Space
+    `Box(-1, 1, (3,), float32)`: hip, knee and ankle torque, x 200 N m.
+
+    ## Observation Space
+    `Box(-inf, inf, (11,), float32)`: [y, theta, q_hip, q_knee, q_ankle, x_dot, y_dot,
+    theta_dot, q_dot_hip, q_dot_knee, q_dot_ankle]; y the torso centre height (m, 1.25 standing),
+    angles in rad counter-clockwise (theta > 0 leans back; the negatives of Gym's), velocities
+    in m/s and rad/s. No global x (the policy must not depend on it).
+
+    ## Rewards
+    `r = x_dot - 0.001 * |a|^2 + 1 / (1 + |theta|) + 1` per step, a the action in [-1, 1]^3.
+
+    ## Starting State
+    `options["start"]`: "standing" (default; Gym's pose) or "supine" (lying on its back, settled
+    at rest), each plus uniform noise in [-0.005, 0.005]; or exactly `options["state"]`, the
+    12-number state [x, y, theta, q(3), x_dot, y_dot, theta_dot, q_dot(3)].
+
+    ## Episode End
+    Terminated if the simulation blows up (non-finite or |state| > 1e3). With
+    `root_termination=True` also when the torso height leaves (0.7, 1.8) m or |theta| >= 0.8
+    rad (the paper's root node). Truncated at 1000 steps by the registered time limit.
+
+    ## Arguments
+    `gymnasium.make("RelayHopper-v0", render_mode=None, root_termination=False)`.
+
+    ## Version History
+    v0: first version. Masses from MuJoCo Hopper-v5 (3.665, 4.058, 2.781, 5.316 kg); joint
+    limits hip and knee [0, 150] deg, ankle [-45, 45] deg; no armature (pymunk has none), so it
+    is twitchier than MuJoCo's and policies do not transfer between the two.
+    """
+
+    links = (
+        Link("torso", (0.0, 1.45), (0.0, 1.05), 0.05, 3.665),
+        Link("thigh", (0.0, 1.05), (0.0, 0.6), 0.05, 4.058, 0, (0.0, 1.05), (0.0, math.radians(150)), 200.0),
+        Link("leg", (0.0, 0.6), (0.0, 0.1), 0.04, 2.781, 1, (0.0, 0.6), (0.0, math.radians(150)), 200.0),
+        Link("foot", (-0.13, 0.1), (0.26, 0.1), 0.06, 5.316, 2, (0.0, 0.1), (-math.radians(45), math.radians(45)),
+             200.0),
+    )
+
+
 gym.register(id="RelayCartpoleSwingUp-v0", entry_point=f"{__name__}:CartpoleSwingUp", max_episode_steps=400)
+gym.register(id="RelayHopper-v0", entry_point=f"{__name__}:Hopper", max_episode_steps=1000)
