@@ -28,7 +28,50 @@ def wrap_angle(theta):
     return (theta + math.pi) % (2 * math.pi) - math.pi
 
 
-class CartpoleSwingUp(gym.Env):
+class PygameView:
+    """Lazy pygame drawing shared by the environments: `_canvas` gives a blank surface,
+    `_present` shows it (human) or returns it as an (H, W, 3) uint8 array (rgb_array)."""
+
+    _screen = None
+    _clock = None
+
+    def _canvas(self, W: int, H: int):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without render_mode; pass render_mode='rgb_array'")
+            return None, None
+        try:
+            import pygame
+        except ImportError as e:
+            raise gym.error.DependencyNotInstalled('pygame is needed to render: pip install -e ".[render]"') from e
+        if self._screen is None:
+            if self.render_mode == "human":  # only a window needs pygame initialised (no audio, no ALSA noise)
+                pygame.display.init()
+                self._screen = pygame.display.set_mode((W, H))
+                self._clock = pygame.time.Clock()
+            else:
+                self._screen = pygame.Surface((W, H))
+        surf = pygame.Surface((W, H))
+        surf.fill((255, 255, 255))
+        return pygame, surf
+
+    def _present(self, pygame, surf):
+        self._screen.blit(surf, (0, 0))
+        if self.render_mode == "human":
+            pygame.event.pump()
+            self._clock.tick(self.metadata["render_fps"])
+            pygame.display.flip()
+            return None
+        return np.transpose(np.array(pygame.surfarray.pixels3d(self._screen)), (1, 0, 2)).copy()
+
+    def close(self):
+        if self._screen is not None:
+            import pygame
+            if self.render_mode == "human":
+                pygame.display.quit()
+            self._screen = None
+
+
+class CartpoleSwingUp(PygameView, gym.Env):
     """
     ## Description
     A pole hinged on a cart that moves along a 4 m track (paper Appendix B.1). The goal is
@@ -98,8 +141,6 @@ class CartpoleSwingUp(gym.Env):
         high = np.array([np.inf, 1, 1, np.inf, np.inf], np.float32)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self._build()
-        self._screen = None
-        self._clock = None
 
     def _build(self):
         self.space = pymunk.Space()
@@ -178,24 +219,10 @@ class CartpoleSwingUp(gym.Env):
         return self._obs(), reward, terminated, False, {}
 
     def render(self):
-        if self.render_mode is None:
-            gym.logger.warn("render() called without render_mode; pass render_mode='rgb_array'")
-            return None
-        try:
-            import pygame
-        except ImportError as e:
-            raise gym.error.DependencyNotInstalled('pygame is needed to render: pip install -e ".[render]"') from e
         W, H, scale = 600, 300, 120.0  # pixels; pixels per metre
-        if self._screen is None:
-            pygame.init()
-            if self.render_mode == "human":
-                pygame.display.init()
-                self._screen = pygame.display.set_mode((W, H))
-            else:
-                self._screen = pygame.Surface((W, H))
-            self._clock = pygame.time.Clock()
-        surf = pygame.Surface((W, H))
-        surf.fill((255, 255, 255))
+        pygame, surf = self._canvas(W, H)
+        if surf is None:
+            return None
         ground = H * 0.6
 
         def px(p):
@@ -208,21 +235,7 @@ class CartpoleSwingUp(gym.Env):
         tip = (cx - self.pole_length * math.sin(th), self.pole_length * math.cos(th))
         pygame.draw.line(surf, (202, 152, 101), px((cx, 0)), px(tip), 8)
         pygame.draw.circle(surf, (129, 132, 203), px((cx, 0)), 5)
-        self._screen.blit(surf, (0, 0))
-        if self.render_mode == "human":
-            pygame.event.pump()
-            self._clock.tick(self.metadata["render_fps"])
-            pygame.display.flip()
-            return None
-        return np.transpose(np.array(pygame.surfarray.pixels3d(self._screen)), (1, 0, 2)).copy()
-
-    def close(self):
-        if self._screen is not None:
-            import pygame
-            if self.render_mode == "human":
-                pygame.display.quit()
-            pygame.quit()
-            self._screen = None
+        return self._present(pygame, surf)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -247,7 +260,7 @@ class Link:
     gear: float = 0.0
 
 
-class PlanarRobot(gym.Env):
+class PlanarRobot(PygameView, gym.Env):
     """Base of the pymunk hopper (and later walkers): everything but the link table.
 
     State s = [x, y, theta, q_1..q_J, x_dot, y_dot, theta_dot, q_dot_1..q_dot_J]: the torso's
@@ -276,7 +289,6 @@ class PlanarRobot(gym.Env):
         self.observation_space = spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         self.gears = np.array([l.gear for l in self.links[1:]])
         self._build()
-        self._screen = None
 
     # --- the pymunk model ----------------------------------------------------------------------
     def _build(self):
@@ -365,7 +377,6 @@ class PlanarRobot(gym.Env):
             hx, hy = (l.b[0] - l.a[0]) / 2, (l.b[1] - l.a[1]) / 2  # centre -> end b, standing pose
             dy = xp.sin(th) * hx + xp.cos(th) * hy
             out += [cy + dy - l.radius, cy - dy - l.radius]
-        n = len(cls.links) - 1
         for j, l in enumerate(cls.links[1:]):
             out += [state[..., 3 + j] - l.limits[0], l.limits[1] - state[..., 3 + j]]
         return xp.stack(out, -1)
@@ -446,8 +457,7 @@ class PlanarRobot(gym.Env):
         s[2] = math.pi / 2
         for j, l in enumerate(cls.links[1:]):
             s[3 + j] = min(max(0.0, l.limits[0]), l.limits[1])
-        s[1] = 0.0
-        s[1] = 0.01 - float(cls.constraint(s[None])[0, :2 * len(cls.links)].min())
+        s[1] = 0.01 - float(cls.constraint(s[None])[0, :2 * len(cls.links)].min())  # lowest end 1 cm up
         return s
 
     @classmethod
@@ -458,28 +468,15 @@ class PlanarRobot(gym.Env):
         for _ in range(int(seconds / env.dt)):
             env.step(np.zeros(env.n_joints))
         out = env.state
-        out[3 + n_j(cls):] = 0.0  # at rest
+        out[3 + env.n_joints:] = 0.0  # at rest
         out[0] = 0.0
         return out
 
     def render(self):
-        if self.render_mode is None:
-            gym.logger.warn("render() called without render_mode; pass render_mode='rgb_array'")
+        W, H, scale = 500, 300, 120.0  # pixels; pixels per metre
+        pygame, surf = self._canvas(W, H)
+        if surf is None:
             return None
-        try:
-            import pygame
-        except ImportError as e:
-            raise gym.error.DependencyNotInstalled('pygame is needed to render: pip install -e ".[render]"') from e
-        W, H, scale = 500, 300, 120.0
-        if self._screen is None:
-            pygame.init()
-            if self.render_mode == "human":
-                pygame.display.init()
-                self._screen = pygame.display.set_mode((W, H))
-            else:
-                self._screen = pygame.Surface((W, H))
-        surf = pygame.Surface((W, H))
-        surf.fill((255, 255, 255))
         cam = self.bodies[0].position.x
         ground = H - 30
 
@@ -496,24 +493,7 @@ class PlanarRobot(gym.Env):
             pygame.draw.line(surf, (70, 110, 200), px(a), px(b), width)
             for p in (a, b):
                 pygame.draw.circle(surf, (70, 110, 200), px(p), width // 2)
-        self._screen.blit(surf, (0, 0))
-        if self.render_mode == "human":
-            pygame.event.pump()
-            pygame.display.flip()
-            return None
-        return np.transpose(np.array(pygame.surfarray.pixels3d(self._screen)), (1, 0, 2)).copy()
-
-    def close(self):
-        if self._screen is not None:
-            import pygame
-            if self.render_mode == "human":
-                pygame.display.quit()
-            pygame.quit()
-            self._screen = None
-
-
-def n_j(cls) -> int:
-    return len(cls.links) - 1
+        return self._present(pygame, surf)
 
 
 class Hopper(PlanarRobot):
