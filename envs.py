@@ -277,6 +277,7 @@ class PlanarRobot(PygameView, gym.Env):
     alive_bonus = 1.0  # kappa
     root_height = (0.7, 1.8)  # root-node termination bounds of the torso height (m) ...
     root_angle = 0.8  # ... and of |theta| (rad)
+    push_speed: float | None = None  # if set, a "pushed" start: standing, moving at this x_dot (m/s)
 
     def __init__(self, render_mode: str | None = None, root_termination: bool = False):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -435,14 +436,18 @@ class PlanarRobot(PygameView, gym.Env):
 
     @classmethod
     def named_starts(cls) -> dict:
-        """Named start states as data: 'standing' (Gym's start) and 'supine' (lying on its back,
-        settled at rest on the ground)."""
+        """Named start states as data: 'standing' (Gym's start), 'supine' (lying on its back,
+        settled at rest on the ground) and, where `push_speed` is set, 'pushed'."""
         n = len(cls.links) - 1
         standing = np.zeros(2 * (3 + n))
         standing[1] = cls._centre_y0()
         if cls not in cls._supine_cache:
             cls._supine_cache[cls] = cls._settle(cls._supine_pose())
-        return {"standing": standing, "supine": cls._supine_cache[cls]}
+        starts = {"standing": standing, "supine": cls._supine_cache[cls]}
+        if cls.push_speed is not None:
+            starts["pushed"] = standing.copy()
+            starts["pushed"][3 + n] = cls.push_speed  # every link moves with the torso
+        return starts
 
     @classmethod
     def _centre_y0(cls):
@@ -543,5 +548,61 @@ class Hopper(PlanarRobot):
     )
 
 
+def _walker_links() -> tuple:
+    """Torso, then the right and the left leg of (thigh, leg, foot), Gym Walker2d's geometry."""
+    leg = (("thigh", (0.0, 1.05), (0.0, 0.6), 0.05, 3.927, (0.0, 1.05), (0.0, math.radians(150))),
+           ("leg", (0.0, 0.6), (0.0, 0.1), 0.04, 2.714, (0.0, 0.6), (0.0, math.radians(150))),
+           ("foot", (0.0, 0.1), (0.2, 0.1), 0.06, 2.945, (0.0, 0.1), (-math.radians(45), math.radians(45))))
+    links = [Link("torso", (0.0, 1.45), (0.0, 1.05), 0.05, 3.534)]
+    for side in ("right", "left"):
+        parent = 0
+        for name, a, b, r, m, anchor, limits in leg:
+            links.append(Link(f"{side}_{name}", a, b, r, m, parent, anchor, limits, 100.0))
+            parent = len(links) - 1
+    return tuple(links)
+
+
+class Walker2D(PlanarRobot):
+    """
+    ## Description
+    The 2-D biped of Gym/MuJoCo's Walker2d (paper Appendices B.3, B.4) rebuilt in pymunk: a
+    torso and two legs of thigh, leg and foot capsules; hips, knees and ankles are hinges. The
+    task is to move forward (+x) without falling, from a standing start with a backward push
+    (`options={"start": "pushed"}`, x_dot = -1 m/s) or lying on its back (`"supine"`).
+
+    ## Action Space
+    `Box(-1, 1, (6,), float32)`: right hip, knee, ankle, left hip, knee, ankle torque, x 100 N m.
+
+    ## Observation Space
+    `Box(-inf, inf, (17,), float32)`: [y, theta, q(6), x_dot, y_dot, theta_dot, q_dot(6)], the
+    joints in action order; units and sign conventions as the Hopper's (angles counter-clockwise,
+    the negatives of Gym's). No global x.
+
+    ## Rewards
+    `r = x_dot - 0.001 * |a|^2 + 1 / (1 + |theta|) + 1` per step.
+
+    ## Starting State
+    `options["start"]`: "standing" (default), "pushed" or "supine", each plus uniform noise in
+    [-0.005, 0.005]; or exactly `options["state"]` (18 numbers).
+
+    ## Episode End
+    Terminated if the simulation blows up. With `root_termination=True` also when the torso
+    height leaves (0.8, 2.0) m or |theta| >= 1 rad (the paper's root node). Truncated at 1000 steps.
+
+    ## Arguments
+    `gymnasium.make("RelayWalker2D-v0", render_mode=None, root_termination=False)`.
+
+    ## Version History
+    v0: first version. Masses from MuJoCo Walker2d-v5 (torso 3.534, thigh 3.927, leg 2.714, foot
+    2.945 kg); limits as the Hopper's; the legs do not collide with each other (as in Gym).
+    """
+
+    root_height = (0.8, 2.0)
+    root_angle = 1.0
+    push_speed = -1.0
+    links = _walker_links()
+
+
 gym.register(id="RelayCartpoleSwingUp-v0", entry_point=f"{__name__}:CartpoleSwingUp", max_episode_steps=400)
 gym.register(id="RelayHopper-v0", entry_point=f"{__name__}:Hopper", max_episode_steps=1000)
+gym.register(id="RelayWalker2D-v0", entry_point=f"{__name__}:Walker2D", max_episode_steps=1000)

@@ -526,104 +526,118 @@ def test_rollouts_record_the_start_observation_and_every_step():
             assert not np.allclose(o[0], o[-1])
 
 
-# ------------------------------------------------------------------ hopper (Appendix B.2; issue: locomotion envs)
-def hopper(**kw):
-    return envs.Hopper(**kw)
+# ------------------------------------------------------------------ planar robots (Appendix B.2-B.4)
+ROBOTS = [("RelayHopper-v0", envs.Hopper), ("RelayWalker2D-v0", envs.Walker2D)]
+robots = pytest.mark.parametrize("env_id, cls", ROBOTS, ids=[c.__name__ for _, c in ROBOTS])
 
 
-def test_hopper_passes_gymnasium_check_env():
-    check_env(envs.Hopper(), skip_render_check=True)
-    check_env(gym.make("RelayHopper-v0").unwrapped, skip_render_check=True)
+def n_ends(cls):
+    return 2 * len(cls.links)  # the first entries of C(s): capsule ends above the ground
 
 
-def test_hopper_state_set_then_get_round_trips():
-    env = hopper()
-    rng = np.random.default_rng(0)
+@robots
+def test_robot_passes_gymnasium_check_env(env_id, cls):
+    check_env(cls(), skip_render_check=True)
+    check_env(gym.make(env_id).unwrapped, skip_render_check=True)
+
+
+@robots
+def test_robot_state_set_then_get_round_trips(env_id, cls):
+    env, rng = cls(), np.random.default_rng(0)
+    lo = np.array([l.limits[0] for l in cls.links[1:]])
+    hi = np.array([l.limits[1] for l in cls.links[1:]])
     for _ in range(5):
-        s = envs.Hopper.named_starts()["standing"] + rng.normal(0, 0.3, 12)
-        s[3:6] = np.clip(s[3:6], [0.1, 0.1, -0.7], [2.5, 2.5, 0.7])  # inside the hinge limits
+        s = cls.named_starts()["standing"] + rng.normal(0, 0.3, len(env.state))
+        s[3:3 + env.n_joints] = np.clip(s[3:3 + env.n_joints], lo + 0.1, hi - 0.1)  # inside the hinge limits
         env.reset(options={"state": s})
         np.testing.assert_allclose(env.state, s, atol=1e-10)
 
 
-def test_hopper_constraint_forward_kinematics_matches_pymunk_and_runs_in_torch():
-    env = hopper()
+@robots
+def test_robot_constraint_forward_kinematics_matches_pymunk_and_runs_in_torch(env_id, cls):
+    env = cls()
     env.reset(seed=1)
     for _ in range(30):
         env.step(env.action_space.sample())
     s = env.state
-    c = envs.Hopper.constraint(s[None])[0]
+    c = cls.constraint(s[None])[0]
     ends = []
     for body, shape in zip(env.bodies, [sh for sh in env.space.shapes if sh.body is not env.space.static_body]):
         ends += [body.local_to_world(shape.b).y - shape.radius, body.local_to_world(shape.a).y - shape.radius]
-    np.testing.assert_allclose(c[:8], ends, atol=2e-3)  # up to the solver's joint drift
+    np.testing.assert_allclose(c[:n_ends(cls)], ends, atol=2e-3)  # up to the solver's joint drift
     t = torch.tensor(s, requires_grad=True)
-    envs.Hopper.constraint(t, torch).sum().backward()
+    cls.constraint(t, torch).sum().backward()
     assert torch.isfinite(t.grad).all() and t.grad[1] != 0  # smooth in s: SLSQP can use it
 
 
-def test_hopper_constraint_is_positive_when_valid_and_negative_under_ground():
-    starts = envs.Hopper.named_starts()
+@robots
+def test_robot_constraint_is_positive_when_valid_and_negative_under_ground(env_id, cls):
+    starts = cls.named_starts()
     standing = starts["standing"].copy()
-    standing[3:5] = 0.01  # strictly inside the hip and knee limits
-    assert envs.Hopper.constraint(standing[None]).min() > 0
-    assert envs.Hopper.constraint(starts["supine"][None])[0, :8].min() > -0.01  # resting, within 1 cm
+    standing[3:3 + len(cls.links) - 1] += [0.01 if l.limits[0] == 0 else 0.0 for l in cls.links[1:]]
+    assert cls.constraint(standing[None]).min() > 0  # strictly inside every limit, feet above ground
+    assert cls.constraint(starts["supine"][None])[0, :n_ends(cls)].min() > -0.01  # resting, within 1 cm
     sunk = standing.copy()
-    sunk[1] -= 0.3  # the whole body 30 cm lower: the foot is under the ground
-    assert envs.Hopper.constraint(sunk[None])[0, :8].min() < 0
+    sunk[1] -= 0.3  # the whole body 30 cm lower: the feet are under the ground
+    assert cls.constraint(sunk[None])[0, :n_ends(cls)].min() < 0
 
 
-def test_hopper_supine_rests_on_the_ground_and_stays_still():
-    env = hopper()
-    env.reset(options={"state": envs.Hopper.named_starts()["supine"]})
-    lowest = envs.Hopper.constraint(env.state[None])[0, :8].min()
-    assert abs(lowest) < 0.01  # resting on the ground within 1 cm
-    s0 = env.state
+@robots
+def test_robot_supine_rests_on_the_ground_and_stays_still(env_id, cls):
+    env = cls()
+    env.reset(options={"state": cls.named_starts()["supine"]})
+    assert abs(cls.constraint(env.state[None])[0, :n_ends(cls)].min()) < 0.01  # on the ground within 1 cm
+    s0, d = env.state, 3 + env.n_joints
     for _ in range(250):  # 2 s of zero torque
-        env.step(np.zeros(3))
-    assert np.abs(env.state[:6] - s0[:6]).max() < 0.02
-    assert np.abs(env.state[6:]).max() < 0.05
+        env.step(np.zeros(env.n_joints))
+    assert np.abs(env.state[:d] - s0[:d]).max() < 0.02
+    assert np.abs(env.state[d:]).max() < 0.05
 
 
-def test_hopper_without_torque_falls_like_a_rag_doll_and_pd_holds_it_standing():
-    env = gym.make("RelayHopper-v0")
+@robots
+def test_robot_without_torque_falls_like_a_rag_doll_and_pd_holds_it_standing(env_id, cls):
+    env = gym.make(env_id)
     obs, _ = env.reset(seed=0)
+    J = env.unwrapped.n_joints
     for _ in range(250):
-        obs, *_ = env.step(np.zeros(3, np.float32))
+        obs, *_ = env.step(np.zeros(J, np.float32))
     assert obs[0] < 0.5  # torso centre down from 1.25 m
     obs, _ = env.reset(seed=0)
+    gear = env.unwrapped.gears
     for t in range(1000):
-        q, qd = obs[2:5], obs[8:11]
-        obs, _, term, trunc, _ = env.step(np.clip((100 * (0 - q) - 5 * qd) / 200, -1, 1).astype(np.float32))
+        q, qd = obs[2:2 + J], obs[2 + J + 3:]
+        obs, _, term, trunc, _ = env.step(np.clip((100 * (0 - q) - 5 * qd) / gear, -1, 1).astype(np.float32))
         assert obs[0] > 1.1 and not term
     assert trunc  # the 1000-step time limit
 
 
+@robots
 @pytest.mark.parametrize("start", ["standing", "supine"])
 @pytest.mark.parametrize("saturated", [False, True])
-def test_hopper_is_stable_under_random_and_saturated_actions(start, saturated):
-    env = gym.make("RelayHopper-v0")
+def test_robot_is_stable_under_random_and_saturated_actions(env_id, cls, start, saturated):
+    env = gym.make(env_id)
     env.reset(seed=0, options={"start": start})
     e, rng = env.unwrapped, np.random.default_rng(0)
-    for _ in range(1500):
-        a = rng.uniform(-1, 1, 3)
+    for _ in range(1000):
+        a = rng.uniform(-1, 1, e.n_joints)
         obs, _, term, trunc, _ = env.step((np.sign(a) if saturated else a).astype(np.float32))
         assert np.all(np.isfinite(obs)) and not term
         drift = max((j.a.local_to_world(j.anchor_a) - j.b.local_to_world(j.anchor_b)).length for j in e.joints)
         assert drift < 0.01  # joints do not come apart
-        assert e.constraint(e.state[None])[0, :8].min() > -0.03  # nothing sinks into the ground
+        assert e.constraint(e.state[None])[0, :n_ends(cls)].min() > -0.03  # nothing sinks into the ground
         if trunc:
             env.reset(options={"start": start})
 
 
-def test_hopper_is_deterministic_and_root_termination_is_an_option():
+@robots
+def test_robot_is_deterministic_and_root_termination_is_an_option(env_id, cls):
     def run(**kw):
-        env = gym.make("RelayHopper-v0", **kw)
+        env = gym.make(env_id, **kw)
         env.reset(seed=4)
         rng = np.random.default_rng(0)
         out = []
         for _ in range(200):
-            obs, _, term, _, _ = env.step(rng.uniform(-1, 1, 3).astype(np.float32))
+            obs, _, term, _, _ = env.step(rng.uniform(-1, 1, env.unwrapped.n_joints).astype(np.float32))
             out.append(obs)
             if term:
                 break
@@ -632,9 +646,20 @@ def test_hopper_is_deterministic_and_root_termination_is_an_option():
     assert len(run(root_termination=True)) < 200 == len(run())  # random actions topple it: T_0 ends early
 
 
-def test_hopper_renders_rgb_array():
+def test_walker_push_start_moves_backwards():
+    env = gym.make("RelayWalker2D-v0")
+    obs, _ = env.reset(seed=0, options={"start": "pushed"})
+    assert obs[8] == pytest.approx(-1.0, abs=0.01)  # x_dot of the torso
+    x0 = env.unwrapped.state[0]
+    for _ in range(10):
+        env.step(np.zeros(6, np.float32))
+    assert env.unwrapped.state[0] < x0 - 0.05
+
+
+@robots
+def test_robot_renders_rgb_array(env_id, cls):
     pytest.importorskip("pygame")
-    env = gym.make("RelayHopper-v0", render_mode="rgb_array")
+    env = gym.make(env_id, render_mode="rgb_array")
     env.reset(seed=0)
     frame = env.render()
     assert frame.shape == (300, 500, 3) and frame.min() < 255

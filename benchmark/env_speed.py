@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import envs  # noqa: E402
 
-ENVS = ["RelayCartpoleSwingUp-v0", "RelayHopper-v0", "Hopper-v5", "Walker2d-v5"]
+ENVS = ["RelayCartpoleSwingUp-v0", "RelayHopper-v0", "RelayWalker2D-v0", "Hopper-v5", "Walker2d-v5"]
 
 
 def step_rate(env_id: str, n: int) -> float:
