@@ -319,9 +319,6 @@ class PlanarRobot(PygameView, gym.Env):
                 c.error_bias = 1e-30  # correct joint drift fully each step (default ~1 %)
             self.space.add(pivot, limit)
             self.joints.append(pivot)
-        # standing-pose geometry, for setting states: body centres and hinge anchors
-        self._centre0 = np.array([b.position for b in self.bodies])
-        self._anchor0 = np.array([l.anchor for l in self.links])
 
     @property
     def state(self) -> np.ndarray:
@@ -603,6 +600,85 @@ class Walker2D(PlanarRobot):
     links = _walker_links()
 
 
+def _humanoid_links() -> tuple:
+    """Torso with head, two legs (hip, knee, ankle), two arms (shoulder, elbow): 10 hinges."""
+    r = math.radians
+    links = [Link("torso", (0.0, 1.6), (0.0, 1.0), 0.08, 10.0)]
+    for side in ("right", "left"):
+        hip = len(links)
+        links += [Link(f"{side}_thigh", (0.0, 1.0), (0.0, 0.55), 0.06, 4.0, 0, (0.0, 1.0), (r(-30), r(120)), 100.0),
+                  Link(f"{side}_shin", (0.0, 0.55), (0.0, 0.1), 0.05, 3.0, hip, (0.0, 0.55), (r(-150), 0.0), 100.0),
+                  Link(f"{side}_foot", (-0.05, 0.1), (0.15, 0.1), 0.05, 1.5, hip + 1, (0.0, 0.1), (r(-45), r(45)), 50.0)]
+    for side in ("right", "left"):
+        shoulder = len(links)
+        links += [Link(f"{side}_upper_arm", (0.0, 1.45), (0.0, 1.15), 0.04, 1.5, 0, (0.0, 1.45), (r(-60), r(170)), 25.0),
+                  Link(f"{side}_forearm", (0.0, 1.15), (0.0, 0.9), 0.035, 1.0, shoulder, (0.0, 1.15), (0.0, r(150)),
+                       25.0)]
+    return tuple(links)
+
+
+class PlanarHumanoid(PlanarRobot):
+    """
+    ## Description
+    A reduced planar humanoid standing in for the paper's 3-D humanoid (Appendix B.5): a torso
+    with head, two legs (hip, knee, ankle) and two arms (shoulder, elbow), 10 hinges. The task
+    is to walk forward (+x) without falling.
+
+    The paper's node 0 learns to walk with the motion restricted to the sagittal plane; node 1
+    learns in full space. A planar robot is always in its sagittal plane, so the constraint
+    lifted here is its 2-D analogue: `torso_assist` > 0 adds a damped rotary spring between the
+    world and the torso (stiffness `torso_assist` N m/rad, damping a tenth of it, rest angle 0)
+    that holds the torso pitch near upright, the way the plane restriction removes the
+    falling-sideways modes. Off (0, the default) is the unconstrained robot.
+
+    ## Action Space
+    `Box(-1, 1, (10,), float32)`: right hip, knee, ankle, left hip, knee, ankle (x 100, 100, 50
+    N m), right shoulder, elbow, left shoulder, elbow (x 25 N m).
+
+    ## Observation Space
+    `Box(-inf, inf, (25,), float32)`: [y, theta, q(10), x_dot, y_dot, theta_dot, q_dot(10)],
+    units and conventions as the Hopper's (angles counter-clockwise). No global x.
+
+    ## Rewards
+    `r = x_dot - 0.001 * |a|^2 + 1 / (1 + |theta|) + 1` per step (the upright term stands in for
+    the paper's centre-of-mass deviation, which is 0 in the plane).
+
+    ## Starting State
+    `options["start"]`: "standing" (default) or "supine", plus uniform noise in [-0.005, 0.005];
+    or exactly `options["state"]` (26 numbers).
+
+    ## Episode End
+    Terminated if the simulation blows up. With `root_termination=True` also when the torso
+    centre height leaves (0.9, 2.0) m or |theta| >= 1 rad. Truncated at 1000 steps.
+
+    ## Arguments
+    `gymnasium.make("RelayPlanarHumanoid-v0", render_mode=None, root_termination=False,
+    torso_assist=0.0)`.
+
+    ## Version History
+    v0: first version; masses and sizes are round numbers of an adult's proportions, not a
+    published model.
+    """
+
+    links = _humanoid_links()
+    root_height = (0.9, 2.0)
+    root_angle = 1.0
+
+    def __init__(self, render_mode: str | None = None, root_termination: bool = False, torso_assist: float = 0.0):
+        if torso_assist < 0:
+            raise ValueError(f"torso_assist must be >= 0 (N m/rad), got {torso_assist}")
+        self.torso_assist = float(torso_assist)
+        super().__init__(render_mode, root_termination)
+
+    def _build(self):
+        super()._build()
+        if self.torso_assist > 0:
+            spring = pymunk.DampedRotarySpring(self.space.static_body, self.bodies[0], 0.0, self.torso_assist,
+                                               0.1 * self.torso_assist)
+            self.space.add(spring)
+
+
 gym.register(id="RelayCartpoleSwingUp-v0", entry_point=f"{__name__}:CartpoleSwingUp", max_episode_steps=400)
 gym.register(id="RelayHopper-v0", entry_point=f"{__name__}:Hopper", max_episode_steps=1000)
 gym.register(id="RelayWalker2D-v0", entry_point=f"{__name__}:Walker2D", max_episode_steps=1000)
+gym.register(id="RelayPlanarHumanoid-v0", entry_point=f"{__name__}:PlanarHumanoid", max_episode_steps=1000)

@@ -527,7 +527,8 @@ def test_rollouts_record_the_start_observation_and_every_step():
 
 
 # ------------------------------------------------------------------ planar robots (Appendix B.2-B.4)
-ROBOTS = [("RelayHopper-v0", envs.Hopper), ("RelayWalker2D-v0", envs.Walker2D)]
+ROBOTS = [("RelayHopper-v0", envs.Hopper), ("RelayWalker2D-v0", envs.Walker2D),
+          ("RelayPlanarHumanoid-v0", envs.PlanarHumanoid)]
 robots = pytest.mark.parametrize("env_id, cls", ROBOTS, ids=[c.__name__ for _, c in ROBOTS])
 
 
@@ -574,7 +575,7 @@ def test_robot_constraint_forward_kinematics_matches_pymunk_and_runs_in_torch(en
 def test_robot_constraint_is_positive_when_valid_and_negative_under_ground(env_id, cls):
     starts = cls.named_starts()
     standing = starts["standing"].copy()
-    standing[3:3 + len(cls.links) - 1] += [0.01 if l.limits[0] == 0 else 0.0 for l in cls.links[1:]]
+    standing[3:3 + len(cls.links) - 1] += [0.01 * ((l.limits[0] == 0) - (l.limits[1] == 0)) for l in cls.links[1:]]
     assert cls.constraint(standing[None]).min() > 0  # strictly inside every limit, feet above ground
     assert cls.constraint(starts["supine"][None])[0, :n_ends(cls)].min() > -0.01  # resting, within 1 cm
     sunk = standing.copy()
@@ -664,3 +665,16 @@ def test_robot_renders_rgb_array(env_id, cls):
     frame = env.render()
     assert frame.shape == (300, 500, 3) and frame.min() < 255
     env.close()
+
+
+def test_humanoid_torso_assist_holds_the_pitch_and_switches_off():
+    def lean_after_zero_torque(assist):
+        env = gym.make("RelayPlanarHumanoid-v0", torso_assist=assist)
+        obs, _ = env.reset(seed=0)
+        for _ in range(250):
+            obs, *_ = env.step(np.zeros(10, np.float32))
+        return abs(obs[1])
+    assert lean_after_zero_torque(2000.0) < 0.1  # the sagittal-plane stand-in keeps the torso upright
+    assert lean_after_zero_torque(0.0) > 1.0  # without it the rag doll falls flat
+    with pytest.raises(ValueError, match="torso_assist"):
+        envs.PlanarHumanoid(torso_assist=-1.0)

@@ -6,9 +6,9 @@ MuJoCo's Hopper-v5 and Walker2d-v5 are measured in the same run when `gymnasium[
 is installed (it is not a project dependency); otherwise they are skipped. Each env is
 created with gymnasium.make (time limit on, env checker off) and stepped with uniform
 random actions, resetting at episode ends. Prints a table and writes
-benchmark/results/env_speed.{csv,json}. A stability sweep of our hopper (random and
+benchmark/results/env_speed.{csv,json}. A stability sweep of our robots (random and
 saturated actions, from standing and supine: max joint drift, max ground penetration,
-NaN) runs with --stability N.
+NaN), for the hopper, walker and humanoid, runs with --stability N.
 """
 from __future__ import annotations
 
@@ -24,9 +24,11 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-import envs  # noqa: E402
+import envs  # noqa: E402,F401  (registers the Relay* envs)
 
-ENVS = ["RelayCartpoleSwingUp-v0", "RelayHopper-v0", "RelayWalker2D-v0", "Hopper-v5", "Walker2d-v5"]
+ENVS = ["RelayCartpoleSwingUp-v0", "RelayHopper-v0", "RelayWalker2D-v0", "RelayPlanarHumanoid-v0", "Hopper-v5",
+        "Walker2d-v5"]
+ROBOTS = ["RelayHopper-v0", "RelayWalker2D-v0", "RelayPlanarHumanoid-v0"]
 
 
 def step_rate(env_id: str, n: int) -> float:
@@ -43,25 +45,28 @@ def step_rate(env_id: str, n: int) -> float:
 
 def stability(n: int) -> list[dict]:
     rows = []
-    for start in ("standing", "supine"):
-        for mode in ("random", "saturated"):
-            env = gym.make("RelayHopper-v0", disable_env_checker=True)
-            env.reset(seed=0, options={"start": start})
-            e, rng = env.unwrapped, np.random.default_rng(0)
-            drift = pen = 0.0
-            finite = True
-            for _ in range(n):
-                a = rng.uniform(-1, 1, 3)
-                obs, _, term, trunc, _ = env.step(np.sign(a) if mode == "saturated" else a)
-                finite &= bool(np.all(np.isfinite(obs)))
-                drift = max(drift, max((j.a.local_to_world(j.anchor_a) - j.b.local_to_world(j.anchor_b)).length
-                                       for j in e.joints))
-                pen = max(pen, -float(envs.Hopper.constraint(e.state[None])[0, :8].min()))
-                if term or trunc:
-                    env.reset(options={"start": start})
-            rows.append({"start": start, "actions": mode, "steps": n, "max_joint_drift_cm": round(100 * drift, 2),
-                         "max_penetration_cm": round(100 * pen, 2), "all_finite": finite})
-            print(rows[-1], flush=True)
+    cases = [(env_id, start, mode) for env_id in ROBOTS for start in ("standing", "supine")
+             for mode in ("random", "saturated")]
+    for env_id, start, mode in cases:
+        env = gym.make(env_id, disable_env_checker=True)
+        env.reset(seed=0, options={"start": start})
+        e, rng = env.unwrapped, np.random.default_rng(0)
+        n_ends = 2 * len(e.links)
+        drift = pen = 0.0
+        finite = True
+        for _ in range(n):
+            a = rng.uniform(-1, 1, e.n_joints)
+            obs, _, term, trunc, _ = env.step(np.sign(a) if mode == "saturated" else a)
+            finite &= bool(np.all(np.isfinite(obs)))
+            drift = max(drift, max((j.a.local_to_world(j.anchor_a) - j.b.local_to_world(j.anchor_b)).length
+                                   for j in e.joints))
+            pen = max(pen, -float(e.constraint(e.state[None])[0, :n_ends].min()))
+            if term or trunc:
+                env.reset(options={"start": start})
+        rows.append({"env": env_id, "start": start, "actions": mode, "steps": n,
+                     "max_joint_drift_cm": round(100 * drift, 2), "max_penetration_cm": round(100 * pen, 2),
+                     "all_finite": finite})
+        print(rows[-1], flush=True)
     return rows
 
 
