@@ -678,6 +678,27 @@ class PlanarHumanoid(PlanarRobot):
             self.space.add(spring)
 
 
+def record_episode(env: gym.Env, policy, path, max_steps: int = 1000, every: int = 2, fps: int = 30,
+                   seed: int | None = None, options: dict | None = None) -> int:
+    """Run `policy(obs) -> action` in an env made with render_mode="rgb_array" and write every
+    `every`-th frame to a GIF at `path` (pillow, from the render extra). Returns the steps run."""
+    try:
+        from PIL import Image
+    except ImportError as e:
+        raise gym.error.DependencyNotInstalled('pillow is needed to write a GIF: pip install -e ".[render]"') from e
+    obs, _ = env.reset(seed=seed, options=options)
+    frames, t = [env.render()], 0
+    for t in range(1, max_steps + 1):
+        obs, _, term, trunc, _ = env.step(policy(obs))
+        if t % every == 0:
+            frames.append(env.render())
+        if term or trunc:
+            break
+    images = [Image.fromarray(f) for f in frames]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    return t
+
+
 gym.register(id="RelayCartpoleSwingUp-v0", entry_point=f"{__name__}:CartpoleSwingUp", max_episode_steps=400)
 gym.register(id="RelayHopper-v0", entry_point=f"{__name__}:Hopper", max_episode_steps=1000)
 gym.register(id="RelayWalker2D-v0", entry_point=f"{__name__}:Walker2D", max_episode_steps=1000)

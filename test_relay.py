@@ -678,3 +678,11 @@ def test_humanoid_torso_assist_holds_the_pitch_and_switches_off():
     assert lean_after_zero_torque(0.0) > 1.0  # without it the rag doll falls flat
     with pytest.raises(ValueError, match="torso_assist"):
         envs.PlanarHumanoid(torso_assist=-1.0)
+
+
+def test_an_episode_is_written_as_a_gif(tmp_path):
+    pytest.importorskip("pygame")
+    pytest.importorskip("PIL")
+    env = gym.make("RelayHopper-v0", render_mode="rgb_array")
+    steps = envs.record_episode(env, lambda obs: np.zeros(3, np.float32), tmp_path / "e.gif", max_steps=20, seed=0)
+    assert steps == 20 and (tmp_path / "e.gif").read_bytes()[:6] == b"GIF89a"
