@@ -686,3 +686,20 @@ def test_an_episode_is_written_as_a_gif(tmp_path):
     env = gym.make("RelayHopper-v0", render_mode="rgb_array")
     steps = envs.record_episode(env, lambda obs: np.zeros(3, np.float32), tmp_path / "e.gif", max_steps=20, seed=0)
     assert steps == 20 and (tmp_path / "e.gif").read_bytes()[:6] == b"GIF89a"
+
+
+@robots
+def test_robot_passive_energy_never_grows(env_id, cls):
+    """Zero torque: gravity, contacts, limits and damping may only take energy away."""
+    env = cls()
+    env.reset(seed=0)
+
+    def energy():
+        return sum(0.5 * b.mass * b.velocity.length ** 2 + 0.5 * b.moment * b.angular_velocity ** 2
+                   + 9.81 * b.mass * b.position.y for b in env.bodies)
+
+    e0, worst = energy(), -np.inf
+    for _ in range(500):
+        env.step(np.zeros(env.n_joints))
+        worst = max(worst, energy() - e0)
+    assert worst < 0.01 * e0  # no energy appears from nowhere (1 % slack for contact slop)

@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 import envs  # noqa: E402,F401  (registers RelayCartpoleSwingUp-v0)
 from ppo import PPO, PPOConfig  # noqa: E402
 
-ENVS = {"cartpole": "RelayCartpoleSwingUp-v0", "pendulum": "Pendulum-v1"}
+ENVS = {"cartpole": "RelayCartpoleSwingUp-v0", "hopper": "RelayHopper-v0", "pendulum": "Pendulum-v1"}
 N_ENVS, N_STEPS, EPOCHS, MINIBATCH = 8, 256, 10, 64
 
 
@@ -109,7 +109,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--steps", type=int, default=50_000, help="training budget per run")
     p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--envs", default="cartpole,pendulum")
+    p.add_argument("--envs", default="cartpole,pendulum", help=f"comma-separated, from {sorted(ENVS)}")
     p.add_argument("--minibatch", type=int, default=MINIBATCH, help="our PPO's minibatch (SB3 keeps 64)")
     p.add_argument("--out", type=Path, default=ROOT / "benchmark" / "results")
     args = p.parse_args()
