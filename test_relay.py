@@ -703,3 +703,29 @@ def test_robot_passive_energy_never_grows(env_id, cls):
         env.step(np.zeros(env.n_joints))
         worst = max(worst, energy() - e0)
     assert worst < 0.01 * e0  # no energy appears from nowhere (1 % slack for contact slop)
+
+
+class NaNAfter(gym.Wrapper):
+    """Pendulum whose observations turn NaN after `k` steps: a simulator blowing up."""
+
+    def __init__(self, env, k):
+        super().__init__(env)
+        self.k, self.t = k, 0
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        self.t += 1
+        return (obs * np.nan if self.t > self.k else obs), r, term, trunc, info
+
+
+def test_cli_stops_on_nan_with_a_message_and_keeps_finished_nodes(tmp_path, capsys, monkeypatch):
+    task = pendulum_task()
+    good = relay.learn_relay_networks(task, tmp_path, seed=0, max_nodes=1, log=lambda *_: None)
+    task.make_env = lambda: NaNAfter(gym.make("Pendulum-v1"), 40)
+    task.success_target = 2.0  # never met: Alg. 1 goes on to train node 1, which meets the NaN
+    monkeypatch.setitem(relay.TASKS, "pendulum", lambda: task)
+    assert relay.main(["pendulum", "--out", str(tmp_path), "--resume"]) == 1
+    err = capsys.readouterr().err
+    assert "non-finite observation" in err and "saved" in err and len(err.strip().splitlines()) == 1
+    kept = relay.load_graph(task, tmp_path, seed=0)
+    assert len(kept) == len(good) == 1 and kept[0].v_bar == good[0].v_bar
