@@ -268,26 +268,28 @@ class PPO:
         stats = []
         for _ in range(cfg.epochs):
             perm = torch.randperm(B, generator=self.gen)
-            for start in range(0, B, cfg.minibatch):
-                idx = perm[start:start + cfg.minibatch]
-                mean, v = agent.pi(z[idx]), agent.v(z[idx]).squeeze(-1)
-                logp = gaussian_log_prob((act[idx] - mean) / torch.exp(agent.log_std), agent.log_std)
-                a = adv_t[idx]
+            # shuffle once per epoch, then take contiguous minibatches (one gather, not one per minibatch)
+            zs, acts, logps, advs, rets = z[perm], act[perm], logp_old[perm], adv_t[perm], ret_t[perm]
+            for mb in range(0, B, cfg.minibatch):
+                sl = slice(mb, mb + cfg.minibatch)
+                mean, v = agent.pi(zs[sl]), agent.v(zs[sl]).squeeze(-1)
+                logp = gaussian_log_prob((acts[sl] - mean) / torch.exp(agent.log_std), agent.log_std)
+                a = advs[sl]
                 a = (a - a.mean()) / (a.std() + 1e-8)
                 # L_clip = E[min(ratio * A, clip(ratio, 1 - eps, 1 + eps) * A)]
-                ratio = torch.exp(logp - logp_old[idx])
+                ratio = torch.exp(logp - logps[sl])
                 pg_loss = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a).mean()
-                v_loss = 0.5 * ((v - ret_t[idx]) ** 2).mean()
+                v_loss = 0.5 * ((v - rets[sl]) ** 2).mean()
                 ent = (agent.log_std + 0.5 * np.log(2 * np.pi * np.e)).sum()  # Gaussian entropy, state-independent
                 loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * ent
-                if not torch.isfinite(loss):
-                    raise NonFiniteError("non-finite loss (NaN or inf) during PPO training")
                 self.opt.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
                 self.opt.step()
                 stats.append(torch.stack([pg_loss.detach(), v_loss.detach()]))
         pg, vl = torch.stack(stats).mean(0).tolist()
+        if not np.isfinite(pg + vl):  # checked once per update: a NaN loss makes every later one NaN too
+            raise NonFiniteError("non-finite loss (NaN or inf) during PPO training")
         return {"pg_loss": pg, "v_loss": vl}
 
     def learn(self, total_steps: int, callback: Callable[[dict], bool] | None = None) -> "PPO":
