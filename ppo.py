@@ -235,7 +235,7 @@ class PPO:
             # reward scaling by the std of the running discounted return
             self.disc_ret = self.disc_ret * cfg.gamma + rew
             if cfg.norm_reward:
-                self.ret_rms.update(self.disc_ret[:, None].reshape(-1))
+                self.ret_rms.update(self.disc_ret)
                 agent.ret_std.fill_(float(np.sqrt(self.ret_rms.var.item())) + 1e-8)
             scaled = rew / float(agent.ret_std)
             if trunc.any():  # a time-limit cut is not a death: bootstrap with gamma * V(s_T) (REFERENCE.md)

@@ -31,6 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import envs  # noqa: E402,F401  (registers RelayCartpoleSwingUp-v0)
 from ppo import PPO, PPOConfig  # noqa: E402
+from env_speed import step_rate  # noqa: E402  (benchmark/ is on sys.path when run as a script)
 
 ENVS = {"cartpole": "RelayCartpoleSwingUp-v0", "hopper": "RelayHopper-v0", "pendulum": "Pendulum-v1"}
 N_ENVS, N_STEPS, EPOCHS, MINIBATCH = 8, 256, 10, 64
@@ -38,18 +39,6 @@ N_ENVS, N_STEPS, EPOCHS, MINIBATCH = 8, 256, 10, 64
 
 def make(env_id):
     return lambda: gym.make(env_id, disable_env_checker=True)
-
-
-def raw_step_rate(env_id, n=20000):
-    env = make(env_id)()
-    env.reset(seed=0)
-    acts = np.random.default_rng(0).uniform(-1, 1, (n, *env.action_space.shape)).astype(np.float32)
-    t = time.perf_counter()
-    for a in acts:
-        _, _, term, trunc, _ = env.step(a)
-        if term or trunc:
-            env.reset()
-    return n / (time.perf_counter() - t)
 
 
 def evaluate(act, env_id, episodes=10, seed=10_000):
@@ -118,7 +107,7 @@ def main():
     rows = []
     for name in args.envs.split(","):
         env_id = ENVS[name]
-        raw = raw_step_rate(env_id)
+        raw = step_rate(env_id, 20_000)
         for seed in range(args.seeds):
             ours = run_ours(env_id, args.steps, seed, cfg)
             sb3 = run_sb3(env_id, args.steps, seed)
