@@ -379,6 +379,30 @@ class PlanarRobot(PygameView, gym.Env):
             out += [state[..., 3 + j] - l.limits[0], l.limits[1] - state[..., 3 + j]]
         return xp.stack(out, -1)
 
+    @classmethod
+    def resting_constraint(cls, state, xp=np, within: float = 0.05, tau: float = 0.01):
+        """C(s) plus "the body rests on the ground": the lowest capsule end (a smooth minimum,
+        -tau log sum exp(-c / tau), which is at most tau log(2 links) below the true one) is no
+        more than `within` m above the ground. Eq. 3 with this keeps states physically valid
+        and grounded (a hovering body would just fall). (..., 2 * links + 2 * joints + 1)."""
+        c = cls.constraint(state, xp)
+        ends = c[..., :2 * len(cls.links)]
+        m = xp.amin(ends, -1)[..., None]  # shift for a stable log-sum-exp (numpy and torch alike)
+        lowest = m[..., 0] - tau * xp.log(xp.sum(xp.exp(-(ends - m) / tau), -1))
+        return xp.concatenate([c, (within - lowest)[..., None]], -1)
+
+    @classmethod
+    def valid_state(cls, state):
+        """The nearest state that satisfies C(s) >= 0 and rests on the ground, changing only
+        the hinge angles (clipped into their limits) and the height (the lowest capsule end
+        put on the ground). States (..., state_dim), numpy; a copy."""
+        s = np.array(state, dtype=np.float64, copy=True)
+        n = len(cls.links) - 1
+        lo, hi = np.array([l.limits for l in cls.links[1:]]).T
+        s[..., 3:3 + n] = np.clip(s[..., 3:3 + n], lo, hi)
+        s[..., 1] -= cls.constraint(s)[..., :2 * len(cls.links)].min(-1)
+        return s
+
     # --- gymnasium API -------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)

@@ -53,6 +53,18 @@ def reset_to_state(env: gym.Env, state: np.ndarray, seed: int | None = None):
 
 
 @dataclass
+class Subtask:
+    """A node given by the user instead of by Eq. 3 (MANUAL mode): its start distribution
+    rho_k = N(mu, diag(sigma^2)), its parent (None: a root), the env options it trains under
+    (e.g. a constraint that is switched on for it only) and its PPO budget (None: the task's)."""
+    mu: np.ndarray
+    sigma: np.ndarray
+    parent: int | None
+    env_kwargs: dict = field(default_factory=dict)
+    steps: int | None = None
+
+
+@dataclass
 class Task:
     """Everything the algorithm needs to know about a problem. Adding a task adds one of these.
 
@@ -62,7 +74,7 @@ class Task:
     (the Gaussians are diagonal).
     """
     name: str
-    make_env: Callable[[], gym.Env]
+    make_env: Callable[..., gym.Env]  # make_env(**env_kwargs): the task's env (default kwargs: the original task)
     obs_of_state: Callable  # (states (..., d), xp) -> observations (..., obs_dim)
     mu_rho: np.ndarray  # original start distribution rho = N(mu_rho, diag(sigma_rho^2))
     sigma_rho: np.ndarray
@@ -89,11 +101,18 @@ class Task:
     threshold_samples: int = 100  # M of Alg. 3
     regression_episodes: int = 64  # rollouts for the additional value regression
     obs_names: list[str] | None = None  # axis labels of the rollout plot
+    valid_state: Callable[[np.ndarray], np.ndarray] | None = None  # projects sampled starts onto C(s) >= 0
+    min_steps: int = 0  # no early stop of a node before this many samples
+    distance: Callable[[np.ndarray], float] | None = None  # forward distance of an episode (T+1, obs_dim), reported
+    subtasks: list[Subtask] | None = None  # MANUAL mode: the nodes, in training order
+    mode: str = "auto"  # "auto": Alg. 1 with Eq. 3; "manual": train `subtasks`
+    switching: str = "parent"  # execution: "parent" (hand over to the parent only) or "any" (also non-parent)
 
     def sample_states(self, mu, sigma, n: int, rng: np.random.Generator) -> np.ndarray:
-        """n states from N(mu, diag(sigma^2)), clipped to the state box, (n, d)."""
-        s = mu + sigma * rng.standard_normal((n, len(mu)))
-        return np.clip(s, self.state_low, self.state_high)
+        """n states from N(mu, diag(sigma^2)), clipped to the state box (and made physically
+        valid where the task says how), (n, d)."""
+        s = np.clip(mu + sigma * rng.standard_normal((n, len(mu))), self.state_low, self.state_high)
+        return s if self.valid_state is None else self.valid_state(s)
 
 
 # --- cartpole swing-up (Appendix B.1) ----------------------------------------------------
@@ -106,7 +125,7 @@ def cartpole_task() -> Task:
     pi = math.pi
     return Task(
         name="cartpole",
-        make_env=lambda: gym.make("RelayCartpoleSwingUp-v0", disable_env_checker=True),
+        make_env=lambda **kw: gym.make("RelayCartpoleSwingUp-v0", disable_env_checker=True, **kw),
         obs_of_state=envs.CartpoleSwingUp.observation_of_state,
         constraint=envs.CartpoleSwingUp.constraint,
         # state [x, theta, x_dot, theta_dot]; theta = 0 upright, pi hanging
@@ -123,7 +142,88 @@ def cartpole_task() -> Task:
     )
 
 
-TASKS: dict[str, Callable[[], Task]] = {"cartpole": cartpole_task}
+# --- planar robots: get up from lying on the back, recover from a push (Appendices B.2-B.4)
+def robot_forward_distance(cls) -> Callable[[np.ndarray], float]:
+    """Torso forward distance of an episode (T+1, obs_dim): the observed x_dot integrated
+    over the control steps (observations carry no x)."""
+    i_xdot = len(cls.links) + 1  # obs = [y, theta, q(J), x_dot, ...], J = links - 1
+    return lambda obs: float(np.sum(obs[1:, i_xdot]) * cls.dt)
+
+
+def robot_success(cls, min_distance: float = 1.0) -> Callable[[np.ndarray, bool], bool]:
+    """Success of the getting-up and push tasks: the torso gets inside the root's bounds
+    (height above cls.root_height[0], |theta| < cls.root_angle), never leaves them again
+    (it does not fall), the episode runs to the time limit, and the torso moves forward at
+    least `min_distance` m from the moment it was up."""
+    distance = robot_forward_distance(cls)
+
+    def success(obs: np.ndarray, failed: bool) -> bool:
+        if failed:
+            return False
+        up = (obs[:, 0] > cls.root_height[0]) & (np.abs(obs[:, 1]) < cls.root_angle)
+        if not up.any():
+            return False
+        after = obs[int(np.argmax(up)):]
+        return bool(up[int(np.argmax(up)):].all()) and distance(after) >= min_distance
+    return success
+
+
+def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
+    """A PlanarRobot task: rho = the named start `start` with small noise, rho_0 = standing
+    with wider noise (the root's simpler task), states [x, y, theta, q, x_dot, y_dot,
+    theta_dot, q_dot] with x fixed at 0 (nothing depends on it), C(s) = the robot's
+    constraint plus "resting on the ground"."""
+    n = len(cls.links) - 1
+    starts = cls.named_starts()
+    q_lo, q_hi = np.array([l.limits for l in cls.links[1:]]).T
+
+    def per_entry(y, theta, q, v, omega, q_dot):  # a vector over the state layout, x entry 0
+        return np.array([0.0, y, theta, *[q] * n, v, v, omega, *[q_dot] * n])
+    obs_names = ["y [m]", "theta [rad]", *[f"q_{l.name}" for l in cls.links[1:]], "x' [m/s]", "y' [m/s]",
+                 "theta'", *[f"q'_{l.name}" for l in cls.links[1:]]]
+    task = Task(
+        name=name,
+        make_env=lambda **kw: gym.make(env_id, disable_env_checker=True, **kw),
+        obs_of_state=cls.observation_of_state,
+        constraint=cls.resting_constraint, valid_state=cls.valid_state,
+        mu_rho=starts[start], sigma_rho=per_entry(0.005, 0.005, 0.005, 0.005, 0.005, 0.005),
+        mu_rho0=starts["standing"], sigma_rho0=per_entry(0.0, 0.1, 0.1, 0.2, 0.5, 0.5),
+        sigma_node=per_entry(0.0, 0.2, 0.2, 0.3, 1.0, 1.0),
+        state_low=np.array([0.0, 0.0, -math.pi, *q_lo, -3.0, -3.0, -10.0, *[-15.0] * n]),
+        state_high=np.array([0.0, 2.0, math.pi, *q_hi, 3.0, 3.0, 10.0, *[15.0] * n]),
+        root_termination=lambda obs: cls.root_failed(np.hstack([np.zeros((len(obs), 1)), obs])),
+        success=robot_success(cls), distance=robot_forward_distance(cls), obs_names=obs_names,
+        root_steps=600_000, node_steps=1_500_000, min_steps=300_000, node_success=0.8, node_eval_every=25,
+        node_eval_episodes=16, max_nodes=5, success_target=0.8,
+    )
+    for k, v in overrides.items():
+        setattr(task, k, v)
+    return task
+
+
+def humanoid_task(assist: float = 2000.0) -> Task:
+    """Humanoid walks (Appendix B.5) in MANUAL mode: node 0 learns to walk with the torso
+    pitch assist on (envs.PlanarHumanoid's 2-D stand-in for the paper's sagittal-plane
+    restriction); node 1 learns without it, from standing with its pitch and joints
+    disturbed, to bring the robot back to states node 0's V calls good. At run time the
+    physics is unconstrained and the executor may switch to any node (non-parent switching)."""
+    cls = envs.PlanarHumanoid
+    task = robot_task("humanoid", "RelayPlanarHumanoid-v0", cls, "standing", switching="any", mode="manual",
+                      root_steps=1_500_000, node_steps=1_500_000, success_target=0.9)
+    n = len(cls.links) - 1
+    disturbed = np.array([0.0, 0.0, 0.3, *[0.2] * n, 0.5, 0.5, 1.0, *[1.0] * n])
+    task.subtasks = [Subtask(task.mu_rho0, task.sigma_rho0, None, {"torso_assist": assist}),
+                     Subtask(task.mu_rho0, disturbed, 0, {})]
+    return task
+
+
+TASKS: dict[str, Callable[[], Task]] = {
+    "cartpole": cartpole_task,
+    "hopper": lambda: robot_task("hopper", "RelayHopper-v0", envs.Hopper, "supine"),
+    "walker-push": lambda: robot_task("walker-push", "RelayWalker2D-v0", envs.Walker2D, "pushed", success_target=0.9),
+    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7),
+    "humanoid": humanoid_task,
+}
 
 
 # ---------------------------------------------------------------------------------------
@@ -141,6 +241,7 @@ class Node:
     seconds: float = 0.0  # wall time to train this node, threshold included
     t0: bool = False  # trained under the root's T_0 (Alg. 1's root; not the ONE baseline)
     zone: np.ndarray | None = None  # Alg. 3's sampled starts with V_k > V-bar_k: Eq. 3's search starts
+    env_kwargs: dict = field(default_factory=dict)  # env options pi_k trained under (MANUAL subtasks)
 
 
 def _uses_t0(node: Node) -> bool:
@@ -168,10 +269,11 @@ class Rollouts:
     obs: list  # per episode (T+1, obs_dim) observations
     active: list  # per episode (T+1,) index of the node in control
     rewards: list  # per episode (T,) rewards, relay bonus included
+    frames: list | None = None  # per episode [(step, rgb image)] when rendered
 
 
 def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_node: int | None,
-              single_node: bool, deterministic: bool = True) -> Rollouts:
+              single_node: bool, deterministic: bool = True, frame_every: int = 0) -> Rollouts:
     """Roll out from `starts` (B, d).
 
     single_node=False: execute the graph (section "Applying Relay Networks"): begin at
@@ -181,9 +283,13 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, star
     single_node=True: run node `start_node` alone under its own T_k (Alg. 1 line 11): a
     hand-over ends the rollout with the Eq. 4 bonus, the root's extra termination counts
     as failure. This is what Alg. 3 and the value regression roll out.
+    frame_every > 0: also keep an rgb_array frame every that many steps (for a video).
     """
     B = len(starts)
-    env_list = [task.make_env() for _ in range(B)]
+    env_kwargs = graph[start_node].env_kwargs if single_node else {}  # T_k's physics, or the original task's
+    if frame_every:
+        env_kwargs = {**env_kwargs, "render_mode": "rgb_array"}
+    env_list = [task.make_env(**env_kwargs) for _ in range(B)]
     obs = np.stack([task.reset_to(e, s, seed + i) for i, (e, s) in enumerate(zip(env_list, starts))]).astype(np.float32)
     gen = torch.Generator().manual_seed(seed)
     gamma = task.ppo.gamma
@@ -192,11 +298,12 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, star
     else:
         active = np.full(B, start_node)
     if not single_node:
-        active = _hand_over(graph, active, obs)
+        active = _switch(task, graph, active, obs)
     alive = np.ones(B, bool)
     ret, disc, failed, handed = np.zeros(B), np.zeros(B), np.zeros(B, bool), np.zeros(B, bool)
     obs_hist, act_hist, rew_hist = [[o.copy()] for o in obs], [[a] for a in active], [[] for _ in range(B)]
     hook = relay_hook(task, graph, start_node) if single_node else None
+    frames = [[(0, e.render())] for e in env_list] if frame_every else None
     t = 0
     while alive.any():
         stepped = alive.copy()
@@ -224,10 +331,12 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, star
                 handed |= ended  # ... a hand-over is not
             env_end |= ended
         else:
-            active = _hand_over(graph, active, obs)
+            active = _switch(task, graph, active, obs)
         for i in np.flatnonzero(stepped):
             obs_hist[i].append(obs[i].copy())
             act_hist[i].append(active[i])
+            if frame_every and ((t + 1) % frame_every == 0 or env_end[i]):
+                frames[i].append((t + 1, env_list[i].render()))
         alive = stepped & ~env_end
         t += 1
     for e in env_list:
@@ -235,7 +344,8 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, star
     obs_arr = [np.array(h) for h in obs_hist]
     success = np.array([task.success(h, bool(f)) for h, f in zip(obs_arr, failed)])
     return Rollouts(ret, disc, failed, handed, success, np.array([len(r) for r in rew_hist]),
-                    np.array([h[0] for h in obs_arr]), obs_arr, [np.array(a) for a in act_hist], [np.array(r) for r in rew_hist])
+                    np.array([h[0] for h in obs_arr]), obs_arr, [np.array(a) for a in act_hist],
+                    [np.array(r) for r in rew_hist], frames)
 
 
 def _hand_over(graph: list[Node], active: np.ndarray, obs: np.ndarray) -> np.ndarray:
@@ -251,6 +361,27 @@ def _hand_over(graph: list[Node], active: np.ndarray, obs: np.ndarray) -> np.nda
             moved |= bool(good.any())
         if not moved:
             break
+    return active
+
+
+def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """The execution rule of task.switching.
+
+    "parent": hand over to the parent while V_parent(s) > V-bar_parent.
+    "any" (the paper's non-parent switching, used for its humanoid): in addition, when the
+    active node's own V(s) <= V-bar (its state left its good zone, which also happens to a
+    root, which has no parent to hand over to), switch to the node whose V(s) is highest,
+    then apply the parent rule again.
+    """
+    active = _hand_over(graph, active, obs)
+    if task.switching == "any" and len(graph) > 1:
+        v = np.stack([value(n, obs) for n in graph])  # (K, B)
+        cols = np.arange(len(obs))
+        left = v[active, cols] <= np.array([graph[k].v_bar for k in active])
+        active[left] = np.argmax(v[:, left], axis=0)
+        active = _hand_over(graph, active, obs)
+    elif task.switching not in ("parent", "any"):
+        raise RelayError(f"task.switching must be 'parent' or 'any', got {task.switching!r}")
     return active
 
 
@@ -430,21 +561,24 @@ def node_seed(seed: int, k: int) -> int:
 
 def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray, parent: int | None, seed: int,
                log=print, budget: int | None = None, label: str | None = None, uses_t0: bool = True,
-               early_stop: bool = True) -> Node:
+               early_stop: bool = True, env_kwargs: dict | None = None) -> Node:
     """PolicySearch (Alg. 1 lines 5/14), the additional value regression, ComputeThreshold (lines 6/15).
 
-    Appends the node to `graph` (while training, so that the hook sees it) and returns it."""
+    The node trains, and Alg. 3 rolls it out, in task.make_env(**env_kwargs) (MANUAL
+    subtasks may change the physics). Appends the node to `graph` (while training, so that
+    the hook sees it) and returns it."""
     t0 = time.perf_counter()
     k = len(graph)
     torch.manual_seed(seed)
-    env = task.make_env()
+    env_kwargs = dict(env_kwargs or {})
+    env = task.make_env(**env_kwargs)
     agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], task.ppo.hidden, task.ppo.init_log_std,
                   task.ppo.obs_clip)
     env.close()
     node = Node(mu=np.asarray(mu, float), sigma=np.asarray(sigma, float), parent=parent, agent=agent,
-                t0=uses_t0 and parent is None)
+                t0=uses_t0 and parent is None, env_kwargs=env_kwargs)
     graph.append(node)
-    fns = [lambda: StartFrom(task.make_env(), task, node.mu, node.sigma) for _ in range(task.ppo.n_envs)]
+    fns = [lambda: StartFrom(task.make_env(**env_kwargs), task, node.mu, node.sigma) for _ in range(task.ppo.n_envs)]
     ppo = PPO(fns, task.ppo, agent=agent, step_hook=relay_hook(task, graph, k), seed=seed)
     budget = budget or (task.root_steps if parent is None else task.node_steps)
     label = label or f"node {k}"
@@ -467,7 +601,7 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
         rate = execute(task, graph, starts, seed + 2, start_node=k).success.mean()
         streak[0] = streak[0] + 1 if rate >= task.node_success else 0
         log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%")
-        return early_stop and streak[0] >= 2
+        return early_stop and streak[0] >= 2 and info["samples"] >= task.min_steps
 
     try:
         ppo.learn(budget, callback)
@@ -515,16 +649,35 @@ def eq3_starts(task: Task, node: Node, n: int = 8) -> np.ndarray:
 
 
 def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = False, max_nodes: int | None = None,
-                         log=print) -> list[Node]:
-    """Alg. 1. Checkpoints every finished node in `out`; resumes from there if asked."""
-    max_nodes = max_nodes or task.max_nodes
-    graph = load_graph(task, out, seed) if resume and (out / "graph.json").exists() else []
+                         log=print, mode: str | None = None) -> list[Node]:
+    """Alg. 1 (mode "auto"), or MANUAL mode: the same loop with the nodes' rho_k, parents and
+    env options taken from task.subtasks instead of from Eq. 3. Checkpoints every finished
+    node in `out`; resumes from there if asked."""
+    mode = mode or task.mode
+    if mode not in ("auto", "manual"):
+        raise RelayError(f"mode must be 'auto' or 'manual', got {mode!r}")
+    if mode == "manual" and not task.subtasks:
+        raise RelayError(f"task {task.name!r} lists no subtasks, so it has no MANUAL mode")
+    max_nodes = max_nodes or (len(task.subtasks) if mode == "manual" else task.max_nodes)
+    graph = load_graph(task, out, seed, mode=mode) if resume and (out / "graph.json").exists() else []
     if resume:
         log(f"resuming from {len(graph)} finished node(s) in {out}")
     out.mkdir(parents=True, exist_ok=True)
+
+    def train_subtask(k):
+        st = task.subtasks[k]
+        log(f"MANUAL subtask {k}: mu_rho_{k} = {np.round(st.mu, 3).tolist()}, parent {st.parent}, "
+            f"env options {st.env_kwargs}")
+        train_node(task, graph, st.mu, st.sigma, st.parent, node_seed(seed, k), log, budget=st.steps,
+                   env_kwargs=st.env_kwargs)
+        save_graph(task, graph, out, seed, mode=mode)
+
     if not graph:  # lines 2-8: the root from rho_0
-        train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, node_seed(seed, 0), log)
-        save_graph(task, graph, out, seed)
+        if mode == "manual":
+            train_subtask(0)
+        else:
+            train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, node_seed(seed, 0), log)
+            save_graph(task, graph, out, seed)
     while True:
         k = len(graph) - 1
         ev = evaluate(task, graph, seed + 100_000 + k, task.eval_episodes)  # line 10
@@ -533,9 +686,12 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
         if ev.success.mean() >= task.success_target:
             break
         if len(graph) >= max_nodes:
-            log(f"stopping at the maximum of {max_nodes} nodes without reaching "
-                f"{100 * task.success_target:.0f}% success")
+            log(f"stopping at {'the last subtask' if mode == 'manual' else f'the maximum of {max_nodes} nodes'} "
+                f"without reaching {100 * task.success_target:.0f}% success")
             break
+        if mode == "manual":
+            train_subtask(len(graph))
+            continue
         # line 12: rho_{k+1} from Eq. 3, starting the search at mu_{rho_k}
         node = graph[k]
         mu, info = next_mu_rho(value_of_state(task, node), node.v_bar, eq3_starts(task, node), task.mu_rho, node.w,
@@ -551,21 +707,23 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
 # ---------------------------------------------------------------------------------------
 # Checkpoints: graph.json (nodes, edges, thresholds) + node_k.pt (pi_k, V_k)
 # ---------------------------------------------------------------------------------------
-def save_graph(task: Task, graph: list[Node], out: Path, seed: int, name: str = "graph.json") -> None:
+def save_graph(task: Task, graph: list[Node], out: Path, seed: int, name: str = "graph.json",
+               mode: str = "auto") -> None:
     out.mkdir(parents=True, exist_ok=True)
     nodes = []
     for k, n in enumerate(graph):
         n.agent.save(out / f"node_{k}.pt")
         nodes.append({"mu": n.mu.tolist(), "sigma": n.sigma.tolist(), "parent": n.parent, "v_bar": n.v_bar, "w": n.w,
                       "samples": n.samples, "seconds": n.seconds, "t0": n.t0, "file": f"node_{k}.pt",
-                      "zone": None if n.zone is None else n.zone.tolist()})
-    meta = {"task": task.name, "seed": seed, "state_dim": len(task.mu_rho), "nodes": nodes}
+                      "zone": None if n.zone is None else n.zone.tolist(), "env_kwargs": n.env_kwargs})
+    meta = {"task": task.name, "seed": seed, "mode": mode, "state_dim": len(task.mu_rho), "nodes": nodes}
     tmp = out / (name + ".tmp")
     tmp.write_text(json.dumps(meta, indent=1))
     os.replace(tmp, out / name)  # atomic: a kill mid-write leaves the previous graph intact
 
 
-def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "graph.json") -> list[Node]:
+def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "graph.json",
+               mode: str | None = None) -> list[Node]:
     """Load a saved graph; RelayError (one line) on a missing, corrupt or mismatched one."""
     path = Path(out) / name
     if not path.exists():
@@ -579,13 +737,16 @@ def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "grap
         raise RelayError(f"{path} holds a graph for task {meta.get('task')!r}, not {task.name!r}")
     if seed is not None and meta.get("seed") != seed:
         raise RelayError(f"{path} was trained with --seed {meta.get('seed')}, not {seed}; resume with that seed")
+    if mode is not None and meta.get("mode", "auto") != mode:
+        raise RelayError(f"{path} holds a {meta.get('mode', 'auto')} graph, not {mode}; resume it in that mode")
     graph = []
     for m in nodes_meta:
         try:
             file = Path(out) / m["file"]
             node = Node(np.array(m["mu"], float), np.array(m["sigma"], float), m["parent"], None, float(m["v_bar"]),
                         m["w"], int(m["samples"]), float(m["seconds"]), bool(m.get("t0", False)),
-                        None if m.get("zone") is None else np.array(m["zone"], float).reshape(-1, len(m["mu"])))
+                        None if m.get("zone") is None else np.array(m["zone"], float).reshape(-1, len(m["mu"])),
+                        dict(m.get("env_kwargs") or {}))
         except (KeyError, TypeError, ValueError) as e:
             raise RelayError(f"{path}: corrupt node entry ({type(e).__name__}: {e})") from None
         try:
@@ -647,10 +808,45 @@ def plot_rollouts(ro: Rollouts, path: Path, n: int = 5, obs_names: list[str] | N
     return True
 
 
+NODE_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
+                (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]  # matplotlib's tab10
+
+
+def render_graph(task: Task, graph: list[Node], path: Path, seed: int, fps: int = 30) -> int:
+    """A GIF of the graph executing one episode from the original rho, each frame framed in
+    the colour of the node in control and labelled with it, so the hand-overs are visible.
+    Needs the render extra (pygame, pillow). Returns the number of frames."""
+    try:
+        from PIL import Image, ImageDraw
+    except ImportError:
+        raise RelayError('--render needs pillow and pygame: pip install -e ".[render]"') from None
+    env = task.make_env(render_mode="rgb_array")
+    every = max(1, round(env.metadata.get("render_fps", fps) / fps))  # about real time
+    env.close()
+    start = task.sample_states(task.mu_rho, task.sigma_rho, 1, np.random.default_rng(seed))
+    try:
+        ro = _rollouts(task, graph, start, seed, None, single_node=False, frame_every=every)
+    except gym.error.DependencyNotInstalled as e:
+        raise RelayError(f"--render: {e}") from None
+    images = []
+    for t, frame in ro.frames[0]:
+        k = int(ro.active[0][t])
+        img = Image.fromarray(frame)
+        draw = ImageDraw.Draw(img)
+        colour = NODE_COLOURS[k % len(NODE_COLOURS)]
+        draw.rectangle([0, 0, img.width - 1, img.height - 1], outline=colour, width=6)
+        draw.rectangle([6, 6, 186, 26], fill=colour)
+        draw.text((12, 10), f"node {k} in control  t={t}", fill=(255, 255, 255))
+        images.append(img)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    return len(images)
+
+
 def summary(task: Task, graph: list[Node], ev: Rollouts, seed: int, wall: float) -> dict:
     return {"task": task.name, "seed": seed, "nodes": len(graph), "samples": int(sum(n.samples for n in graph)),
             "wall_seconds": round(wall, 1), "success_rate": float(ev.success.mean()),
             "mean_return": float(ev.returns.mean()), "eval_episodes": len(ev.returns),
+            "mean_distance": None if task.distance is None else float(np.mean([task.distance(o) for o in ev.obs])),
             "per_node": [{"node": k, "parent": n.parent, "mu_rho": np.round(n.mu, 4).tolist(), "v_bar": n.v_bar,
                           "samples": n.samples, "seconds": round(n.seconds, 1)} for k, n in enumerate(graph)]}
 
@@ -662,7 +858,8 @@ def print_summary(s: dict, log=print) -> None:
         log(f"{n['node']:>4} {str(n['parent']):>6} {mu:<36} {n['v_bar']:>12.1f} {n['samples']:>9,d} {n['seconds']:>8.1f}")
     log(f"task {s['task']}, seed {s['seed']}: {s['nodes']} nodes, {s['samples']:,d} samples, {s['wall_seconds']:.0f} s; "
         f"success from rho {100 * s['success_rate']:.0f}% over {s['eval_episodes']} rollouts, "
-        f"mean return {s['mean_return']:.1f}")
+        f"mean return {s['mean_return']:.1f}" + ("" if s.get("mean_distance") is None else
+                                                  f", mean forward distance {s['mean_distance']:.2f} m"))
 
 
 class _Parser(argparse.ArgumentParser):
@@ -694,7 +891,13 @@ def main(argv=None) -> int:
     p.add_argument("--max-nodes", type=_count("--max-nodes"), help="stop Alg. 1 after this many nodes")
     p.add_argument("--baseline", choices=["one"], help="train the ONE baseline with the graph's sample count")
     p.add_argument("--samples", type=_count("--samples"), help="sample budget of --baseline (default: the graph's)")
+    p.add_argument("--mode", choices=["auto", "manual"], help="auto: Alg. 1 with Eq. 3; manual: the task's listed "
+                   "subtasks (default: the task's mode)")
+    p.add_argument("--render", action="store_true", help="with --evaluate: write DIR/graph.gif of one episode, "
+                   "coloured by the node in control")
     args = p.parse_args(argv)
+    if args.render and args.evaluate is None:
+        p.error("--render needs --evaluate DIR")
     torch.set_num_threads(1)  # small networks: 1 thread is as fast as 2 (REFERENCE.md)
     task = TASKS[args.task]()
     if args.episodes:
@@ -710,6 +913,9 @@ def main(argv=None) -> int:
             print_summary(summary(task, graph, ev, args.seed, sum(n.seconds for n in graph)))
             if plot_rollouts(ev, args.evaluate / "rollouts.png", obs_names=task.obs_names):
                 print(f"rollout plot: {args.evaluate / 'rollouts.png'}")
+            if args.render:
+                n = render_graph(task, graph, args.evaluate / "graph.gif", args.seed + 7)
+                print(f"video of one episode ({n} frames): {args.evaluate / 'graph.gif'}")
             return 0
         if args.baseline == "one":
             samples = args.samples
@@ -728,11 +934,12 @@ def main(argv=None) -> int:
             return 0
         if not args.resume and (out / "graph.json").exists():
             raise RelayError(f"{out} already holds a trained graph; pass --resume to continue it or --out to start anew")
-        graph = learn_relay_networks(task, out, args.seed, args.resume, args.max_nodes)
+        mode = args.mode or task.mode
+        graph = learn_relay_networks(task, out, args.seed, args.resume, args.max_nodes, mode=mode)
         ev = evaluate(task, graph, args.seed + 7)
         s = summary(task, graph, ev, args.seed, time.perf_counter() - t0 if not args.resume else
                     sum(n.seconds for n in graph))
-        s["method"] = "AUTO"
+        s["method"] = mode.upper()
         (out / "summary.json").write_text(json.dumps(s, indent=1))
         print_summary(s)
         plotted = plot_rollouts(ev, out / "rollouts.png", obs_names=task.obs_names)

@@ -729,3 +729,101 @@ def test_cli_stops_on_nan_with_a_message_and_keeps_finished_nodes(tmp_path, caps
     assert "non-finite observation" in err and "saved" in err and len(err.strip().splitlines()) == 1
     kept = relay.load_graph(task, tmp_path, seed=0)
     assert len(kept) == len(good) == 1 and kept[0].v_bar == good[0].v_bar
+
+
+# ------------------------------------------------------------------ MANUAL mode, non-parent switching, video
+def test_manual_mode_trains_the_listed_subtasks_under_their_env_options(tmp_path):
+    made = []
+
+    def make_env(**kw):  # the real cartpole; remembers which options each env was made with
+        made.append(dict(kw))
+        return gym.make("RelayCartpoleSwingUp-v0", disable_env_checker=True, **{k: v for k, v in kw.items()
+                                                                             if k != "tag"})
+    child_mu = np.array([0.0, 1.5, 0.0, 0.0])
+    task = small_task(make_env=make_env, success_target=2.0, subtasks=[
+        relay.Subtask(np.zeros(4), np.full(4, 0.1), None, {"tag": "root"}, steps=128),
+        relay.Subtask(child_mu, np.full(4, 0.2), 0, {"tag": "child"})])
+    graph = relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda *_: None, mode="manual")
+    assert len(graph) == 2 and graph[1].parent == 0
+    np.testing.assert_array_equal(graph[1].mu, child_mu)  # rho_1 as listed, not from Eq. 3
+    assert graph[0].samples == 128 and graph[0].env_kwargs == {"tag": "root"}
+    assert {"tag": "child"} in made and {} in made  # trained in its own env; the graph evaluated in the original
+    loaded = relay.load_graph(task, tmp_path, seed=0, mode="manual")
+    assert [n.env_kwargs for n in loaded] == [{"tag": "root"}, {"tag": "child"}]
+    with pytest.raises(relay.RelayError, match="manual graph"):
+        relay.load_graph(task, tmp_path, seed=0, mode="auto")
+    with pytest.raises(relay.RelayError, match="no subtasks"):
+        relay.learn_relay_networks(small_task(), tmp_path / "x", mode="manual")
+
+
+def test_non_parent_switching_goes_to_the_highest_value_when_the_state_leaves_the_zone():
+    task = relay.cartpole_task()
+    graph = two_node_graph(task, 0.0)  # V_0 increases with cos(theta); V_1 is its mirror image
+    graph[1].agent = value_agent(5, 1, feature=1, scale=-100.0)
+    # V-bar_0 at theta = 2 (cos < 0): wherever V_0 <= V-bar_0, V_1 = -V_0 is the highest value
+    graph[0].v_bar = float(relay.value(graph[0], task.obs_of_state(np.array([[0, 2.0, 0, 0]])).astype(np.float32))[0])
+    graph[1].v_bar = -1e9  # node 1 is always inside its zone
+    start = np.array([[0.0, 0.3, 0.0, 4.0]])  # the pole falls away from upright
+    parent_only = relay.execute(task, graph, start, seed=0, start_node=0)
+    assert np.all(parent_only.active[0] == 0)  # a root has no parent: it keeps control
+    task.switching = "any"
+    ro = relay.execute(task, graph, start, seed=0, start_node=0)
+    obs, active = ro.obs[0], ro.active[0]
+    v0 = relay.value(graph[0], obs)
+    left = int(np.argmax(v0 <= graph[0].v_bar))
+    assert left > 0 and np.all(active[:left] == 0) and active[left] == 1  # switched the step it left
+    back = np.flatnonzero((active[:-1] == 1) & (active[1:] == 0)) + 1
+    assert np.all(v0[back] > graph[0].v_bar)  # and back to node 0 by the parent rule only when V_0 > V-bar_0
+    np.testing.assert_array_equal(active == 1, v0 <= graph[0].v_bar)
+
+
+@pytest.mark.parametrize("env_id, cls", ROBOTS[:2])
+def test_robot_valid_state_rests_on_the_ground_inside_the_limits(env_id, cls):
+    rng = np.random.default_rng(0)
+    s = cls.named_starts()["supine"] + rng.normal(0, 0.5, (20, len(cls.named_starts()["supine"])))
+    v = cls.valid_state(s)
+    c = cls.resting_constraint(v)
+    assert c.min() > -1e-9  # C(s) >= 0 and "resting on the ground"
+    assert np.abs(cls.constraint(v)[:, :n_ends(cls)].min(1)).max() < 1e-9  # the lowest point touches the ground
+    changed = [1, *range(3, 3 + len(cls.links) - 1)]  # the height and the hinge angles
+    np.testing.assert_array_equal(np.delete(v, changed, 1), np.delete(s, changed, 1))  # the rest is kept
+    t = torch.tensor(v[0], requires_grad=True)
+    cls.resting_constraint(t, torch)[-1].backward()  # differentiable for Eq. 3
+    assert torch.isfinite(t.grad).all() and t.grad[1] < 0
+
+
+def test_robot_success_needs_getting_up_not_falling_and_moving_forward():
+    task = relay.TASKS["hopper"]()
+    T, i_xdot = 1001, len(envs.Hopper.links) + 1
+    obs = np.zeros((T, 11))
+    obs[:, 0], obs[:, i_xdot] = 1.2, 1.0  # upright all along, 1 m/s: 8 m
+    assert task.success(obs, False) and not task.success(obs, True)
+    lying = obs.copy()
+    lying[:, 0] = 0.2
+    assert not task.success(lying, False)
+    gets_up = obs.copy()
+    gets_up[:500, 0] = 0.2
+    assert task.success(gets_up, False)  # up at 4 s, then 4 m forward
+    falls = gets_up.copy()
+    falls[800, 1] = 1.0  # tilted beyond the root's bound after getting up
+    assert not task.success(falls, False)
+    still = gets_up.copy()
+    still[:, i_xdot] = 0.1  # 0.4 m after getting up
+    assert not task.success(still, False)
+    assert task.distance(obs) == pytest.approx(1000 * 1.0 * envs.Hopper.dt)
+
+
+def test_cli_renders_the_graph_with_the_node_in_control(tmp_path):
+    pytest.importorskip("pygame")
+    PIL = pytest.importorskip("PIL.Image")
+    task = relay.cartpole_task()
+    graph = two_node_graph(task, 0.0)
+    graph[0].v_bar = float(relay.value(graph[0], task.obs_of_state(np.array([[0, 0.5, 0, 0]])).astype(np.float32))[0])
+    relay.save_graph(task, graph, tmp_path, seed=0)
+    p = run_cli("cartpole", "--evaluate", str(tmp_path), "--episodes", "2", "--render")
+    assert p.returncode == 0 and "graph.gif" in p.stdout, p.stderr
+    gif = PIL.open(tmp_path / "graph.gif")
+    assert gif.n_frames > 100  # 400 steps, every 2nd
+    corner = np.array(gif.convert("RGB"))[2, 2]  # the frame's border has the colour of the node in control
+    assert tuple(corner) in [relay.NODE_COLOURS[0], relay.NODE_COLOURS[1]]
+    assert run_cli("cartpole", "--render").returncode == 2
