@@ -22,6 +22,7 @@ which is what Eq. 3, Eq. 4 and Alg. 3 compare against.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import os
@@ -254,6 +255,18 @@ def value(node: Node, obs: np.ndarray) -> np.ndarray:
         return node.agent.value(obs).numpy().astype(np.float64)
 
 
+def in_zone(task: Task, node: Node, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The good zone {V_k(s) > V-bar_k} (B,) bool, and V_k (B,). A state where the root's
+    own T_0 would end its episode is outside the root's zone whatever V_0 says: the value
+    of a terminal state is 0, and V_0 never learned anything there (without this a child
+    learned to hand over by throwing the hopper above T_0's height bound)."""
+    v = value(node, obs)
+    zone = v > node.v_bar
+    if _uses_t0(node) and task.root_termination is not None:
+        zone &= ~np.asarray(task.root_termination(obs), bool)
+    return zone, v
+
+
 # ---------------------------------------------------------------------------------------
 # Batched rollouts: one env per episode, stepped in lockstep, one torch call per node
 # ---------------------------------------------------------------------------------------
@@ -270,6 +283,7 @@ class Rollouts:
     active: list  # per episode (T+1,) index of the node in control
     rewards: list  # per episode (T,) rewards, relay bonus included
     frames: list | None = None  # per episode [(step, rgb image)] when rendered
+    starts: np.ndarray | None = None  # (B, d) the start states
 
 
 def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_node: int | None,
@@ -345,18 +359,19 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, star
     success = np.array([task.success(h, bool(f)) for h, f in zip(obs_arr, failed)])
     return Rollouts(ret, disc, failed, handed, success, np.array([len(r) for r in rew_hist]),
                     np.array([h[0] for h in obs_arr]), obs_arr, [np.array(a) for a in act_hist],
-                    [np.array(r) for r in rew_hist], frames)
+                    [np.array(r) for r in rew_hist], frames, np.asarray(starts))
 
 
-def _hand_over(graph: list[Node], active: np.ndarray, obs: np.ndarray) -> np.ndarray:
-    """Move control to the parent while V_parent(s) > V-bar_parent (execution rule)."""
+def _hand_over(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """Move control to the parent while the state is in the parent's zone, V_parent(s) >
+    V-bar_parent (execution rule)."""
     active = active.copy()
     for _ in range(len(graph)):
         parents = np.array([-1 if graph[k].parent is None else graph[k].parent for k in active])
         moved = False
         for p in np.unique(parents[parents >= 0]):
             idx = np.flatnonzero(parents == p)
-            good = value(graph[p], obs[idx]) > graph[p].v_bar
+            good = in_zone(task, graph[p], obs[idx])[0]
             active[idx[good]] = p
             moved |= bool(good.any())
         if not moved:
@@ -373,13 +388,13 @@ def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray) 
     root, which has no parent to hand over to), switch to the node whose V(s) is highest,
     then apply the parent rule again.
     """
-    active = _hand_over(graph, active, obs)
+    active = _hand_over(task, graph, active, obs)
     if task.switching == "any" and len(graph) > 1:
-        v = np.stack([value(n, obs) for n in graph])  # (K, B)
-        cols = np.arange(len(obs))
-        left = v[active, cols] <= np.array([graph[k].v_bar for k in active])
+        zone, v = zip(*(in_zone(task, n, obs) for n in graph))
+        zone, v = np.stack(zone), np.stack(v)  # (K, B)
+        left = ~zone[active, np.arange(len(obs))]
         active[left] = np.argmax(v[:, left], axis=0)
-        active = _hand_over(graph, active, obs)
+        active = _hand_over(task, graph, active, obs)
     elif task.switching not in ("parent", "any"):
         raise RelayError(f"task.switching must be 'parent' or 'any', got {task.switching!r}")
     return active
@@ -513,8 +528,8 @@ def value_of_state(task: Task, node: Node) -> Callable[[torch.Tensor], torch.Ten
 def relay_hook(task: Task, graph: list[Node], k: int):
     """The PPO step hook of node k: next observations (B, obs_dim) -> (terminate, bonus).
 
-    Root: terminate on T_0's extra condition, no bonus. Others: hand over when the
-    parent's V exceeds its threshold (Alg. 1 line 11) and pay alpha * g(s_tf) with
+    Root: terminate on T_0's extra condition, no bonus. Others: hand over when the state
+    enters the parent's zone, V_parent > V-bar_parent (Alg. 1 line 11) and pay alpha * g(s_tf) with
     g = V_parent(s_tf) (Eq. 4; we add it to the last step's reward, i.e. discounted by
     gamma^t of that step).
     """
@@ -530,8 +545,7 @@ def relay_hook(task: Task, graph: list[Node], k: int):
     p = graph[parent]
 
     def hook(obs):
-        v = value(p, obs)
-        handed = v > p.v_bar
+        handed, v = in_zone(task, p, obs)
         return handed, np.where(handed, task.alpha * v, 0.0)
     return hook
 
@@ -583,6 +597,7 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
     budget = budget or (task.root_steps if parent is None else task.node_steps)
     label = label or f"node {k}"
     streak = [0]
+    best = {"rate": -1.0, "update": 0, "state": None, "last": -1.0}  # the best evaluated policy so far
     eval_rng = np.random.default_rng(seed + 1)
 
     ended_by = "hand-over" if parent is not None else "T0-end" if node.t0 else ""
@@ -601,12 +616,21 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
         rate = execute(task, graph, starts, seed + 2, start_node=k).success.mean()
         streak[0] = streak[0] + 1 if rate >= task.node_success else 0
         log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%")
+        best["last"] = rate
+        if rate > best["rate"]:
+            best.update(rate=rate, update=info["update"], state=copy.deepcopy(agent.state_dict()))
         return early_stop and streak[0] >= 2 and info["samples"] >= task.min_steps
 
     try:
         ppo.learn(budget, callback)
     finally:
         ppo.close()
+    if streak[0] < 2 and best["state"] is not None and best["rate"] > best["last"]:
+        # the budget ran out before the node was done: keep its best evaluated policy (REFERENCE.md:
+        # PPO runs peak and collapse), not the last one
+        agent.load_state_dict(best["state"])
+        log(f"[{label}] budget spent; keeping the policy of update {best['update']} (chain success "
+            f"{100 * best['rate']:.1f}% vs {100 * best['last']:.1f}% at the end)")
     node.samples = ppo.samples
     # "additional regression on the value function" (paper, Analyses): fit V_k to the
     # returns of the final deterministic policy under T_k, which is what execution runs.
@@ -843,7 +867,14 @@ def render_graph(task: Task, graph: list[Node], path: Path, seed: int, fps: int 
 
 
 def summary(task: Task, graph: list[Node], ev: Rollouts, seed: int, wall: float) -> dict:
-    return {"task": task.name, "seed": seed, "nodes": len(graph), "samples": int(sum(n.samples for n in graph)),
+    """The CLI's result table; with more than one node, node 0 alone from the same starts
+    too (what the relay adds)."""
+    alone = None
+    if len(graph) > 1:
+        ro = execute(task, graph[:1], ev.starts, seed)
+        alone = {"success_rate": float(ro.success.mean()), "mean_return": float(ro.returns.mean()),
+                 "mean_distance": None if task.distance is None else float(np.mean([task.distance(o) for o in ro.obs]))}
+    return {"root_alone": alone, "task": task.name, "seed": seed, "nodes": len(graph), "samples": int(sum(n.samples for n in graph)),
             "wall_seconds": round(wall, 1), "success_rate": float(ev.success.mean()),
             "mean_return": float(ev.returns.mean()), "eval_episodes": len(ev.returns),
             "mean_distance": None if task.distance is None else float(np.mean([task.distance(o) for o in ev.obs])),
@@ -860,6 +891,11 @@ def print_summary(s: dict, log=print) -> None:
         f"success from rho {100 * s['success_rate']:.0f}% over {s['eval_episodes']} rollouts, "
         f"mean return {s['mean_return']:.1f}" + ("" if s.get("mean_distance") is None else
                                                   f", mean forward distance {s['mean_distance']:.2f} m"))
+    a = s.get("root_alone")
+    if a:
+        log(f"node 0 alone from the same starts: success {100 * a['success_rate']:.0f}%, mean return "
+            f"{a['mean_return']:.1f}" + ("" if a["mean_distance"] is None else
+                                         f", mean forward distance {a['mean_distance']:.2f} m"))
 
 
 class _Parser(argparse.ArgumentParser):

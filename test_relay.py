@@ -769,12 +769,24 @@ def test_non_parent_switching_goes_to_the_highest_value_when_the_state_leaves_th
     task.switching = "any"
     ro = relay.execute(task, graph, start, seed=0, start_node=0)
     obs, active = ro.obs[0], ro.active[0]
-    v0 = relay.value(graph[0], obs)
-    left = int(np.argmax(v0 <= graph[0].v_bar))
+    zone0 = relay.in_zone(task, graph[0], obs)[0]
+    left = int(np.argmax(~zone0))
     assert left > 0 and np.all(active[:left] == 0) and active[left] == 1  # switched the step it left
     back = np.flatnonzero((active[:-1] == 1) & (active[1:] == 0)) + 1
-    assert np.all(v0[back] > graph[0].v_bar)  # and back to node 0 by the parent rule only when V_0 > V-bar_0
-    np.testing.assert_array_equal(active == 1, v0 <= graph[0].v_bar)
+    assert len(back) and np.all(zone0[back])  # and back to node 0 by the parent rule, inside its zone
+    np.testing.assert_array_equal(active == 1, ~zone0)
+
+
+def test_a_state_that_ends_the_roots_episode_is_outside_its_zone():
+    task = relay.cartpole_task()
+    graph = two_node_graph(task, v_bar=-1e9)  # every V_0 is above V-bar_0 ...
+    obs = task.obs_of_state(np.array([[0, 0.5, 0, 0], [0, 2.0, 0, 0]])).astype(np.float32)
+    zone, _ = relay.in_zone(task, graph[0], obs)
+    assert zone.tolist() == [True, False]  # ... but below horizontal T_0 would end the root's episode
+    handed, bonus = relay.relay_hook(task, graph, 1)(obs)
+    assert handed.tolist() == [True, False] and bonus[1] == 0
+    graph[0].t0 = False  # a root trained without T_0 (ONE) has no such states
+    assert relay.in_zone(task, graph[0], obs)[0].all()
 
 
 @pytest.mark.parametrize("env_id, cls", ROBOTS[:2])
