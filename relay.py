@@ -287,7 +287,8 @@ class Rollouts:
 
 
 def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_node: int | None,
-              single_node: bool, deterministic: bool = True, frame_every: int = 0) -> Rollouts:
+              single_node: bool, deterministic: bool = True, frame_every: int = 0,
+              env_kwargs: dict | None = None) -> Rollouts:
     """Roll out from `starts` (B, d).
 
     single_node=False: execute the graph (section "Applying Relay Networks"): begin at
@@ -298,9 +299,12 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, star
     hand-over ends the rollout with the Eq. 4 bonus, the root's extra termination counts
     as failure. This is what Alg. 3 and the value regression roll out.
     frame_every > 0: also keep an rgb_array frame every that many steps (for a video).
+    env_kwargs: the env options to run in (default: node start_node's own when single_node,
+    the original task's otherwise).
     """
     B = len(starts)
-    env_kwargs = graph[start_node].env_kwargs if single_node else {}  # T_k's physics, or the original task's
+    if env_kwargs is None:
+        env_kwargs = graph[start_node].env_kwargs if single_node else {}  # T_k's physics, or the original task's
     if frame_every:
         env_kwargs = {**env_kwargs, "render_mode": "rgb_array"}
     env_list = [task.make_env(**env_kwargs) for _ in range(B)]
@@ -400,9 +404,11 @@ def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray) 
     return active
 
 
-def execute(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_node: int | None = None) -> Rollouts:
-    """Run the relay graph from each start (deterministic policies)."""
-    return _rollouts(task, graph, starts, seed, start_node, single_node=False)
+def execute(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_node: int | None = None,
+            env_kwargs: dict | None = None) -> Rollouts:
+    """Run the relay graph from each start (deterministic policies), in the original task's
+    env or in task.make_env(**env_kwargs)."""
+    return _rollouts(task, graph, starts, seed, start_node, single_node=False, env_kwargs=env_kwargs or {})
 
 
 def evaluate(task: Task, graph: list[Node], seed: int, n: int | None = None) -> Rollouts:
@@ -613,7 +619,7 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
                 log(line)
             return False
         starts = task.sample_states(node.mu, node.sigma, task.node_eval_episodes, eval_rng)
-        rate = execute(task, graph, starts, seed + 2, start_node=k).success.mean()
+        rate = execute(task, graph, starts, seed + 2, start_node=k, env_kwargs=env_kwargs).success.mean()  # its physics
         streak[0] = streak[0] + 1 if rate >= task.node_success else 0
         log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%")
         best["last"] = rate
