@@ -28,6 +28,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -104,10 +105,13 @@ class Task:
     obs_names: list[str] | None = None  # axis labels of the rollout plot
     valid_state: Callable[[np.ndarray], np.ndarray] | None = None  # projects sampled starts onto C(s) >= 0
     min_steps: int = 0  # no early stop of a node before this many samples
+    patience: int | None = None  # also stop a node after this many checks without a better chain success
+    confusion_episodes: int = 0  # > 0: record Fig. 3c/d confusion matrices for every node (extra rollouts)
+    trust_z: float | None = None  # a zone holds only states within this many std of its node's training data
     distance: Callable[[np.ndarray], float] | None = None  # forward distance of an episode (T+1, obs_dim), reported
     subtasks: list[Subtask] | None = None  # MANUAL mode: the nodes, in training order
     mode: str = "auto"  # "auto": Alg. 1 with Eq. 3; "manual": train `subtasks`
-    switching: str = "parent"  # execution: "parent" (hand over to the parent only) or "any" (also non-parent)
+    switching: str = "parent"  # execution: "parent" (to the parent only), "any" (also non-parent), "max" (NR)
 
     def sample_states(self, mu, sigma, n: int, rng: np.random.Generator) -> np.ndarray:
         """n states from N(mu, diag(sigma^2)), clipped to the state box (and made physically
@@ -140,6 +144,10 @@ def cartpole_task() -> Task:
         root_termination=lambda obs: obs[:, 1] < 0.0,  # pole below horizontal (Appendix B.1)
         success=cartpole_success, obs_names=["x [m]", "cos th", "sin th", "x' [m/s]", "th' [rad/s]"],
         root_steps=200_000, node_steps=300_000, node_success=0.85,
+        # MANUAL mode (--mode manual, the paper's MANUAL baseline): a user's chain upright -> horizontal -> hanging
+        subtasks=[Subtask(np.zeros(4), np.array([0.3, 0.8, 0.5, 1.5]), None),
+                  Subtask(np.array([0.0, pi / 2, 0.0, 0.0]), np.array([0.3, 0.8, 0.5, 1.5]), 0),
+                  Subtask(np.array([0.0, pi, 0.0, 0.0]), np.array([0.3, 0.8, 0.5, 1.5]), 1)],
     )
 
 
@@ -194,7 +202,8 @@ def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
         state_high=np.array([0.0, 2.0, math.pi, *q_hi, 3.0, 3.0, 10.0, *[15.0] * n]),
         root_termination=lambda obs: cls.root_failed(np.hstack([np.zeros((len(obs), 1)), obs])),
         success=robot_success(cls), distance=robot_forward_distance(cls), obs_names=obs_names,
-        root_steps=600_000, node_steps=1_500_000, min_steps=300_000, node_success=0.8, node_eval_every=25,
+        root_steps=600_000, node_steps=1_500_000, min_steps=300_000, patience=6, node_success=0.8, node_eval_every=25,
+        trust_z=4.0,
         node_eval_episodes=16, max_nodes=5, success_target=0.8,
     )
     for k, v in overrides.items():
@@ -243,6 +252,7 @@ class Node:
     t0: bool = False  # trained under the root's T_0 (Alg. 1's root; not the ONE baseline)
     zone: np.ndarray | None = None  # Alg. 3's sampled starts with V_k > V-bar_k: Eq. 3's search starts
     env_kwargs: dict = field(default_factory=dict)  # env options pi_k trained under (MANUAL subtasks)
+    confusion: dict | None = None  # Fig. 3c/d confusion matrices, when task.confusion_episodes > 0
 
 
 def _uses_t0(node: Node) -> bool:
@@ -256,14 +266,24 @@ def value(node: Node, obs: np.ndarray) -> np.ndarray:
 
 
 def in_zone(task: Task, node: Node, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The good zone {V_k(s) > V-bar_k} (B,) bool, and V_k (B,). A state where the root's
-    own T_0 would end its episode is outside the root's zone whatever V_0 says: the value
-    of a terminal state is 0, and V_0 never learned anything there (without this a child
-    learned to hand over by throwing the hopper above T_0's height bound)."""
+    """The good zone {V_k(s) > V-bar_k} (B,) bool, and V_k (B,).
+
+    Two refinements, both because V_k is only known where pi_k has been: a state where
+    the root's own T_0 would end its episode is outside the root's zone (the value of a
+    terminal state is 0); and, with task.trust_z set, so is a state with any observation
+    entry more than trust_z standard deviations from the mean of what node k trained on
+    (its observation normaliser). Without the second, children learned to hand over in
+    states V_parent overrates: on the hopper, failed hand-overs had a knee velocity ~8 std
+    out and V_0 ~30 % above the return that followed.
+    """
     v = value(node, obs)
     zone = v > node.v_bar
     if _uses_t0(node) and task.root_termination is not None:
         zone &= ~np.asarray(task.root_termination(obs), bool)
+    if task.trust_z is not None:
+        rms = node.agent.obs_rms
+        z = (obs - rms.mean.numpy()) / np.sqrt(rms.var.numpy() + 1e-8)
+        zone &= np.abs(z).max(-1) <= task.trust_z
     return zone, v
 
 
@@ -391,6 +411,7 @@ def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray) 
     active node's own V(s) <= V-bar (its state left its good zone, which also happens to a
     root, which has no parent to hand over to), switch to the node whose V(s) is highest,
     then apply the parent rule again.
+    "max" (the NR baseline's rule): the node whose V(s) is highest, at every step.
     """
     active = _hand_over(task, graph, active, obs)
     if task.switching == "any" and len(graph) > 1:
@@ -399,8 +420,10 @@ def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray) 
         left = ~zone[active, np.arange(len(obs))]
         active[left] = np.argmax(v[:, left], axis=0)
         active = _hand_over(task, graph, active, obs)
-    elif task.switching not in ("parent", "any"):
-        raise RelayError(f"task.switching must be 'parent' or 'any', got {task.switching!r}")
+    elif task.switching == "max":  # NR's execution: the policy of the highest V, every step
+        active = np.argmax(np.stack([value(n, obs) for n in graph]), axis=0)
+    elif task.switching != "parent":
+        raise RelayError(f"task.switching must be 'parent', 'any' or 'max', got {task.switching!r}")
     return active
 
 
@@ -457,7 +480,8 @@ def compute_threshold(task: Task, graph: list[Node], k: int, seed: int) -> tuple
     R_bar = R[~ro.failed].mean() if not ro.failed.all() else R.mean()
     good = R > R_bar  # lines 7-13
     v = value(node, ro.start_obs)
-    return best_split(v, good), {"R_bar": float(R_bar), "good": good, "v": v, "starts": starts}  # line 14
+    return best_split(v, good), {"R_bar": float(R_bar), "good": good, "v": v, "starts": starts,  # line 14
+                                 "start_obs": ro.start_obs}
 
 
 # ---------------------------------------------------------------------------------------
@@ -581,19 +605,22 @@ def node_seed(seed: int, k: int) -> int:
 
 def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray, parent: int | None, seed: int,
                log=print, budget: int | None = None, label: str | None = None, uses_t0: bool = True,
-               early_stop: bool = True, env_kwargs: dict | None = None) -> Node:
+               early_stop: bool = True, env_kwargs: dict | None = None, agent: Agent | None = None,
+               hidden: tuple | None = None, on_update: Callable[[int], None] | None = None) -> Node:
     """PolicySearch (Alg. 1 lines 5/14), the additional value regression, ComputeThreshold (lines 6/15).
 
     The node trains, and Alg. 3 rolls it out, in task.make_env(**env_kwargs) (MANUAL
-    subtasks may change the physics). Appends the node to `graph` (while training, so that
-    the hook sees it) and returns it."""
+    subtasks may change the physics). `agent`: continue training this one (CL's warm start)
+    instead of a fresh one of size `hidden` (default task.ppo.hidden). `on_update(samples)`
+    is called after every PPO update (testing curves). Appends the node to `graph` (while
+    training, so that the hook sees it) and returns it."""
     t0 = time.perf_counter()
     k = len(graph)
     torch.manual_seed(seed)
     env_kwargs = dict(env_kwargs or {})
     env = task.make_env(**env_kwargs)
-    agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], task.ppo.hidden, task.ppo.init_log_std,
-                  task.ppo.obs_clip)
+    agent = agent or Agent(env.observation_space.shape[0], env.action_space.shape[0], hidden or task.ppo.hidden,
+                           task.ppo.init_log_std, task.ppo.obs_clip)
     env.close()
     node = Node(mu=np.asarray(mu, float), sigma=np.asarray(sigma, float), parent=parent, agent=agent,
                 t0=uses_t0 and parent is None, env_kwargs=env_kwargs)
@@ -610,6 +637,8 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
     rho_name = f"rho_{k}" if node.t0 or parent is not None else "rho"
 
     def callback(info):
+        if on_update is not None:
+            on_update(info["samples"])
         line = (f"[{label}] update {info['update']:3d}/{info['n_updates']}  samples {info['samples']:8,d}  "
                 f"return {info['mean_return']:10.1f}  "
                 + (f"{ended_by:>9} {100 * info['hook_end_rate']:5.1f}%  " if ended_by else "")
@@ -619,13 +648,17 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
                 log(line)
             return False
         starts = task.sample_states(node.mu, node.sigma, task.node_eval_episodes, eval_rng)
-        rate = execute(task, graph, starts, seed + 2, start_node=k, env_kwargs=env_kwargs).success.mean()  # its physics
+        ro = execute(task, graph, starts, seed + 2, start_node=k, env_kwargs=env_kwargs)  # in its own physics
+        rate = ro.success.mean()
         streak[0] = streak[0] + 1 if rate >= task.node_success else 0
-        log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%")
+        log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%" + _handover_calibration(task, graph, k, ro))
         best["last"] = rate
         if rate > best["rate"]:
             best.update(rate=rate, update=info["update"], state=copy.deepcopy(agent.state_dict()))
-        return early_stop and streak[0] >= 2 and info["samples"] >= task.min_steps
+        stalled = task.patience is not None and info["update"] - best["update"] >= task.patience * task.node_eval_every
+        if early_stop and stalled:
+            log(f"[{label}] no better chain success for {task.patience} checks: stopping")
+        return early_stop and (streak[0] >= 2 and info["samples"] >= task.min_steps or stalled)
 
     try:
         ppo.learn(budget, callback)
@@ -644,8 +677,11 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
     starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.regression_episodes, rng)
     ro = _rollouts(task, graph, starts, seed + 3, k, single_node=True)
     obs, targets = regression_targets(task, node, ro)
+    v_net_before = copy.deepcopy(agent.v) if task.confusion_episodes else None
     before, after = fit_value(agent, obs, targets, seed=seed)
     node.v_bar, th = compute_threshold(task, graph, k, seed + 4)
+    if v_net_before is not None:
+        node.confusion = confusion_matrices(task, graph, k, v_net_before, th, seed + 5)
     node.zone = th["starts"][th["v"] > node.v_bar]
     node.w = task.w if task.w is not None else appendix_d_w(th["v"][th["good"]] if th["good"].any() else th["v"],
                                                               node.mu, task.mu_rho)
@@ -653,6 +689,51 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
     log(f"[{label}] done: {node.samples:,d} samples, {node.seconds:.0f} s; value regression mse {before:.3g} -> "
         f"{after:.3g}; Alg. 3: R-bar {th['R_bar']:.1f}, {th['good'].mean() * 100:.0f}% good, V-bar {node.v_bar:.1f}")
     return node
+
+
+def _handover_calibration(task: Task, graph: list[Node], k: int, ro: Rollouts) -> str:
+    """For a log line: where node k handed over to its parent p, V_p(s_tf) against the
+    discounted return that actually followed (a V_p that the child exploits shows up as
+    V far above the return)."""
+    p = graph[k].parent
+    if p is None:
+        return ""
+    v, g = [], []
+    for obs, act, rew in zip(ro.obs, ro.active, ro.rewards):
+        tf = np.flatnonzero(act != k)
+        if len(tf):
+            t = int(tf[0])
+            v.append(float(value(graph[p], obs[t:t + 1])[0]))
+            g.append(float(np.sum(rew[t:] * task.ppo.gamma ** np.arange(len(rew) - t))))
+    if not v:
+        return "  no hand-over"
+    return f"  hand-over {len(v)}/{len(ro.obs)}: V_{p} {np.mean(v):.1f} vs return after {np.mean(g):.1f}"
+
+
+def confusion_matrices(task: Task, graph: list[Node], k: int, v_net_before: torch.nn.Module, th: dict,
+                       seed: int) -> dict:
+    """Paper Fig. 3c/d: "V_k(s) > V-bar_k" as a predictor of "the rollout from s is not
+    ended by a failure condition", over task.confusion_episodes fresh single-node rollouts
+    from 1.5 Sigma_k, with V before and after the additional value regression (each with its
+    own Alg. 3 threshold, from the same Alg. 3 rollouts). Rows: predicted good/bad;
+    columns: not failed/failed."""
+    node = graph[k]
+    rng = np.random.default_rng(seed)
+    starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.confusion_episodes, rng)
+    ro = _rollouts(task, graph, starts, seed, k, single_node=True)
+    ok = ~ro.failed
+    after_v = value(node, ro.start_obs)
+    v_net_after, node.agent.v = node.agent.v, v_net_before  # V before the regression, for a moment
+    try:
+        before_v, before_th = value(node, ro.start_obs), value(node, th["start_obs"])
+    finally:
+        node.agent.v = v_net_after
+    out = {}
+    for name, v, v_bar in (("before", before_v, best_split(before_th, th["good"])), ("after", after_v, node.v_bar)):
+        pred = v > v_bar
+        m = [[int(np.sum(pred & ok)), int(np.sum(pred & ~ok))], [int(np.sum(~pred & ok)), int(np.sum(~pred & ~ok))]]
+        out[name] = {"v_bar": float(v_bar), "matrix": m, "accuracy": float(np.mean(pred == ok))}
+    return out
 
 
 def regression_targets(task: Task, node: Node, ro: Rollouts) -> tuple[np.ndarray, np.ndarray]:
@@ -679,11 +760,14 @@ def eq3_starts(task: Task, node: Node, n: int = 8) -> np.ndarray:
 
 
 def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = False, max_nodes: int | None = None,
-                         log=print, mode: str | None = None) -> list[Node]:
+                         log=print, mode: str | None = None, curve: "TestingCurve | None" = None) -> list[Node]:
     """Alg. 1 (mode "auto"), or MANUAL mode: the same loop with the nodes' rho_k, parents and
     env options taken from task.subtasks instead of from Eq. 3. Checkpoints every finished
-    node in `out`; resumes from there if asked."""
+    node in `out`; resumes from there if asked. `curve`: record a testing curve while training."""
     mode = mode or task.mode
+
+    def watch():
+        return None if curve is None else curve.watch(graph, sum(n.samples for n in graph))
     if mode not in ("auto", "manual"):
         raise RelayError(f"mode must be 'auto' or 'manual', got {mode!r}")
     if mode == "manual" and not task.subtasks:
@@ -699,14 +783,14 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
         log(f"MANUAL subtask {k}: mu_rho_{k} = {np.round(st.mu, 3).tolist()}, parent {st.parent}, "
             f"env options {st.env_kwargs}")
         train_node(task, graph, st.mu, st.sigma, st.parent, node_seed(seed, k), log, budget=st.steps,
-                   env_kwargs=st.env_kwargs)
+                   env_kwargs=st.env_kwargs, on_update=watch())
         save_graph(task, graph, out, seed, mode=mode)
 
     if not graph:  # lines 2-8: the root from rho_0
         if mode == "manual":
             train_subtask(0)
         else:
-            train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, node_seed(seed, 0), log)
+            train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, node_seed(seed, 0), log, on_update=watch())
             save_graph(task, graph, out, seed)
     while True:
         k = len(graph) - 1
@@ -729,7 +813,7 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
         log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{k + 1} = {np.round(mu, 3).tolist()}  V_{k} = {info['v']:.1f} "
             f"(V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}")
         # lines 11, 13-17: train pi_{k+1} on Eq. 4 under T_{k+1}, threshold, add node and edge
-        train_node(task, graph, mu, task.sigma_node, k, node_seed(seed, k + 1), log)
+        train_node(task, graph, mu, task.sigma_node, k, node_seed(seed, k + 1), log, on_update=watch())
         save_graph(task, graph, out, seed)
     return graph
 
@@ -745,7 +829,8 @@ def save_graph(task: Task, graph: list[Node], out: Path, seed: int, name: str = 
         n.agent.save(out / f"node_{k}.pt")
         nodes.append({"mu": n.mu.tolist(), "sigma": n.sigma.tolist(), "parent": n.parent, "v_bar": n.v_bar, "w": n.w,
                       "samples": n.samples, "seconds": n.seconds, "t0": n.t0, "file": f"node_{k}.pt",
-                      "zone": None if n.zone is None else n.zone.tolist(), "env_kwargs": n.env_kwargs})
+                      "zone": None if n.zone is None else n.zone.tolist(), "env_kwargs": n.env_kwargs,
+                      "confusion": n.confusion})
     meta = {"task": task.name, "seed": seed, "mode": mode, "state_dim": len(task.mu_rho), "nodes": nodes}
     tmp = out / (name + ".tmp")
     tmp.write_text(json.dumps(meta, indent=1))
@@ -776,7 +861,7 @@ def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "grap
             node = Node(np.array(m["mu"], float), np.array(m["sigma"], float), m["parent"], None, float(m["v_bar"]),
                         m["w"], int(m["samples"]), float(m["seconds"]), bool(m.get("t0", False)),
                         None if m.get("zone") is None else np.array(m["zone"], float).reshape(-1, len(m["mu"])),
-                        dict(m.get("env_kwargs") or {}))
+                        dict(m.get("env_kwargs") or {}), m.get("confusion"))
         except (KeyError, TypeError, ValueError) as e:
             raise RelayError(f"{path}: corrupt node entry ({type(e).__name__}: {e})") from None
         try:
@@ -792,15 +877,391 @@ def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "grap
 
 
 # ---------------------------------------------------------------------------------------
-# Baseline ONE: a single policy from rho with the same number of samples
+# Baselines (paper, Experiments): ONE, NR, CL, and testing curves to compare them with
 # ---------------------------------------------------------------------------------------
-def train_one(task: Task, samples: int, seed: int, log=print) -> list[Node]:
-    """One PPO policy trained on the original task from rho (no T_0, no relay), as a
-    one-node graph so that `evaluate` runs it."""
+class TestingCurve:
+    """A testing curve (paper Fig. 4): every `every` training samples, the current controller
+    from a fixed set of seeded starts from the ORIGINAL rho: mean return and success rate.
+    `exec_task`: the task whose execution rule runs the controller (NR's is "max")."""
+
+    def __init__(self, task: Task, every: int, episodes: int, seed: int, exec_task: Task | None = None):
+        self.exec_task, self.every, self.seed = exec_task or task, every, seed
+        self.starts = task.sample_states(task.mu_rho, task.sigma_rho, episodes, np.random.default_rng(seed))
+        self.rows: list[dict] = []
+        self.next = every
+
+    def watch(self, graph: list[Node], offset: int) -> Callable[[int], None]:
+        """train_node's on_update while `graph` (the node in training included) is the
+        controller and `offset` samples were spent before this node."""
+        def on_update(samples: int):
+            total = offset + samples
+            if total >= self.next:
+                ro = execute(self.exec_task, graph, self.starts, self.seed)
+                self.rows.append({"samples": total, "mean_return": float(ro.returns.mean()),
+                                  "success_rate": float(ro.success.mean())})
+                while self.next <= total:
+                    self.next += self.every
+        return on_update
+
+
+def train_one(task: Task, samples: int, seed: int, log=print, hidden: tuple | None = None,
+              curve: TestingCurve | None = None) -> list[Node]:
+    """ONE: one PPO policy trained on the original task from rho (no T_0, no relay) with
+    `samples` samples and hidden sizes `hidden`, as a one-node graph so `evaluate` runs it."""
     graph: list[Node] = []
     train_node(task, graph, task.mu_rho, task.sigma_rho, None, node_seed(seed, 99), log, budget=samples,
-               label="ONE", uses_t0=False, early_stop=False)
+               label="ONE", uses_t0=False, early_stop=False, hidden=hidden,
+               on_update=None if curve is None else curve.watch(graph, 0))
     return graph
+
+
+def one_hidden(task: Task, graph: list[Node], fraction: float = 1.0) -> tuple:
+    """ONE's hidden sizes: as many hidden neurons as all the graph's policies together
+    (each layer K times as wide for K nodes of task.ppo.hidden), times `fraction`."""
+    return tuple(max(1, round(h * len(graph) * fraction)) for h in task.ppo.hidden)
+
+
+def train_nr(task: Task, auto: list[Node], seed: int, log=print, curve: TestingCurve | None = None) -> list[Node]:
+    """NR: AUTO's rho_k and per-node sample budgets, but no relay bonus and no hand-over
+    termination: every policy tries the original task on its own (the root keeps T_0, as in
+    AUTO). No edges; executed with the "max" rule (the highest V at every step)."""
+    graph: list[Node] = []
+    for k, node in enumerate(auto):
+        offset = sum(n.samples for n in graph)
+        train_node(task, graph, node.mu, node.sigma, None, node_seed(seed, k), log, budget=node.samples,
+                   label=f"NR {k}", uses_t0=k == 0, early_stop=False,
+                   on_update=None if curve is None else curve.watch(graph, offset))
+    return graph
+
+
+def train_cl(task: Task, auto: list[Node], seed: int, log=print, curve: TestingCurve | None = None) -> list[Node]:
+    """CL: one policy trained on AUTO's rho_0, ..., rho_K in order, each stage warm-started
+    from the previous one with that node's sample budget (stage 0 under T_0, as AUTO's root)."""
+    agent, offset, stage = None, 0, []
+    for k, node in enumerate(auto):
+        stage = []
+        train_node(task, stage, node.mu, node.sigma, None, node_seed(seed, 50 + k), log, budget=node.samples,
+                   label=f"CL {k}", uses_t0=k == 0, early_stop=False, agent=agent,
+                   on_update=None if curve is None else curve.watch(stage, offset))
+        agent, offset = stage[0].agent, offset + stage[0].samples
+    stage[0].samples, stage[0].t0 = offset, False  # the final policy runs on the original task
+    return stage
+
+
+METHODS = ("AUTO", "MANUAL", "ONE", "NR", "CL")
+
+
+def compare(task: Task, out: Path, seeds: list[int], every: int, episodes: int, log=print,
+            methods: tuple = METHODS, write: bool = True) -> dict | list:
+    """Train every method for every seed, recording testing curves; write curves.csv,
+    curves.png and summary.json to `out` (if `write`; else return the per-run results). A
+    method finished earlier (its result.json in out/seedS/METHOD) is loaded, not retrained,
+    so an interrupted comparison continues."""
+    results = []
+    for seed in seeds:
+        auto = None
+        for method in methods:
+            folder = out / f"seed{seed}" / method.lower()
+            rfile = folder / "result.json"
+            if rfile.exists():
+                results.append(json.loads(rfile.read_text()))
+                if method == "AUTO":
+                    auto = load_graph(task, folder, seed)
+                continue
+            if method in ("ONE", "NR", "CL") and auto is None:
+                raise RelayError(f"{method} needs AUTO's graph for seed {seed}: include AUTO in the methods")
+            log(f"=== {method}, seed {seed}")
+            exec_task = task if method != "NR" else _with(task, switching="max")
+            train_task = _with(task, confusion_episodes=task.confusion_episodes or 100) if method == "AUTO" else task
+            curve = TestingCurve(task, every, episodes, seed + 500, exec_task)
+            t0 = time.perf_counter()
+            if method in ("AUTO", "MANUAL"):
+                if (folder / "graph.json").exists():  # an interrupted run: start this method again
+                    for f in folder.iterdir():
+                        f.unlink()
+                graph = learn_relay_networks(train_task, folder, seed, log=log, mode=method.lower(), curve=curve)
+                if method == "AUTO":
+                    auto = graph
+            elif method == "ONE":
+                graph = train_one(task, sum(n.samples for n in auto), seed, log, one_hidden(task, auto), curve)
+            elif method == "NR":
+                graph = train_nr(task, auto, seed, log, curve)
+            else:
+                graph = train_cl(task, auto, seed, log, curve)
+            save_graph(task, graph, folder, seed, mode="manual" if method == "MANUAL" else "auto")
+            ev = execute(exec_task, graph, curve.starts, curve.seed)  # the curve's last point: the final controller
+            if curve.rows and curve.rows[-1]["samples"] == sum(n.samples for n in graph):
+                curve.rows.pop()
+            curve.rows.append({"samples": int(sum(n.samples for n in graph)), "mean_return": float(ev.returns.mean()),
+                               "success_rate": float(ev.success.mean())})
+            r = {"method": method, "seed": seed, "nodes": len(graph), "samples": curve.rows[-1]["samples"],
+                 "hidden": list(graph[0].agent.hidden), "seconds": round(time.perf_counter() - t0, 1),
+                 "final_success": curve.rows[-1]["success_rate"], "final_return": curve.rows[-1]["mean_return"],
+                 "curve": curve.rows}
+            rfile.write_text(json.dumps(r, indent=1))
+            results.append(r)
+            log(f"=== {method}, seed {seed}: success {100 * r['final_success']:.0f}%, return "
+                f"{r['final_return']:.1f}, {r['samples']:,d} samples, {r['seconds']:.0f} s")
+    return write_comparison(results, out, every, log) if write else results
+
+
+def _with(task: Task, **changes) -> Task:
+    t = copy.copy(task)
+    for k, v in changes.items():
+        setattr(t, k, v)
+    return t
+
+
+def write_comparison(results: list[dict], out: Path, every: int, log=print) -> dict:
+    """curves.csv (one row per curve point), summary.json and the printed table, curves.png."""
+    out.mkdir(parents=True, exist_ok=True)
+    lines = ["method,seed,samples,mean_return,success_rate"]
+    for r in results:
+        lines += [f"{r['method']},{r['seed']},{p['samples']},{p['mean_return']:.3f},{p['success_rate']:.4f}"
+                  for p in r["curve"]]
+    (out / "curves.csv").write_text("\n".join(lines) + "\n")
+    table = {}
+    for m in dict.fromkeys(r["method"] for r in results):
+        rs = [r for r in results if r["method"] == m]
+        table[m] = {k: [r[k] for r in rs] for k in ("seed", "nodes", "samples", "hidden", "seconds", "final_success",
+                                                    "final_return")}
+    (out / "summary.json").write_text(json.dumps(table, indent=1))
+    log(f"\n{'method':<7} {'seeds':>5} {'nodes':>7} {'samples':>9} {'success from rho (per seed)':<30} "
+        f"{'mean return (per seed)':<30}")
+    for m, t in table.items():
+        log(f"{m:<7} {len(t['seed']):>5} {np.mean(t['nodes']):>7.1f} {np.mean(t['samples']):>9,.0f} "
+            f"{' '.join(f'{100 * s:.0f}%' for s in t['final_success']):<30} "
+            f"{' '.join(f'{x:.0f}' for x in t['final_return']):<30}")
+    if plot_curves(results, out / "curves.png", every):
+        log(f"testing curves: {out / 'curves.png'}")
+    return table
+
+
+def plot_curves(results: list[dict], path: Path, every: int) -> bool:
+    """Mean (line) and min-max over seeds (band) of each method's testing curve, on a common
+    grid of `every` samples (each seed interpolated within its own range). False without matplotlib."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for i, m in enumerate(dict.fromkeys(r["method"] for r in results)):
+        rs = [r for r in results if r["method"] == m]
+        top = max(p["samples"] for r in rs for p in r["curve"])
+        grid = np.arange(every, top + every, every)
+        for ax, key in zip(axes, ("mean_return", "success_rate")):
+            ys = []
+            for r in rs:
+                x, y = [p["samples"] for p in r["curve"]], [p[key] for p in r["curve"]]
+                ys.append(np.where((grid >= x[0]) & (grid <= x[-1]), np.interp(grid, x, y), np.nan))
+            ys = np.array(ys)
+            with warnings.catch_warnings():  # all-NaN columns (beyond every seed's range) stay NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean, lo, hi = np.nanmean(ys, 0), np.nanmin(ys, 0), np.nanmax(ys, 0)
+            colour = np.array(NODE_COLOURS[i % len(NODE_COLOURS)]) / 255
+            ax.plot(grid, mean, color=colour, label=f"{m} ({len(rs)} seeds)")
+            ax.fill_between(grid, lo, hi, color=colour, alpha=0.2)
+    axes[0].set_ylabel("mean return from rho")
+    axes[1].set_ylabel("success rate from rho")
+    for ax in axes:
+        ax.set_xlabel("training samples")
+    axes[1].legend(fontsize=8)
+    fig.suptitle("testing curves: the controller so far on the original task (line: mean; band: min-max over seeds)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True
+
+
+def alpha_sweep(task: Task, out: Path, seeds: list[int], alphas: list[float], every: int, episodes: int,
+                log=print) -> list[dict]:
+    """Final testing return and success of AUTO for each alpha of Eq. 4 (alpha = 0: no bonus,
+    but still the hand-over termination). alpha.csv, alpha.png."""
+    rows = []
+    for a in alphas:
+        for seed in seeds:
+            folder = out / f"alpha{a:g}" / f"seed{seed}"
+            rfile = folder / "result.json"
+            if not rfile.exists():
+                log(f"=== alpha {a:g}, seed {seed}")
+                if (folder / "graph.json").exists():
+                    for f in folder.iterdir():
+                        f.unlink()
+                curve = TestingCurve(task, every, episodes, seed + 500)
+                graph = learn_relay_networks(_with(task, alpha=a), folder, seed, log=log, curve=curve)
+                ev = execute(task, graph, curve.starts, curve.seed)
+                rfile.write_text(json.dumps({"alpha": a, "seed": seed, "nodes": len(graph),
+                                             "samples": int(sum(n.samples for n in graph)),
+                                             "final_return": float(ev.returns.mean()),
+                                             "final_success": float(ev.success.mean()), "curve": curve.rows}, indent=1))
+            rows.append(json.loads(rfile.read_text()))
+    _write_sweep(rows, out / "alpha.csv", out / "alpha.png", "alpha", "alpha of Eq. 4", log)
+    return rows
+
+
+def size_sweep(task: Task, out: Path, seeds: list[int], fractions: list[float], every: int, episodes: int,
+               compare_out: Path, log=print) -> list[dict]:
+    """ONE with fractions of the summed hidden neurons of AUTO's graph (AUTO from the
+    comparison's folder, trained there if missing), same samples. size.csv, size.png."""
+    rows = []
+    for seed in seeds:
+        compare(task, compare_out, [seed], every, episodes, log, methods=("AUTO",), write=False)
+        auto = load_graph(task, compare_out / f"seed{seed}" / "auto", seed)
+        for f in fractions:
+            folder = out / f"size{f:g}" / f"seed{seed}"
+            rfile = folder / "result.json"
+            if not rfile.exists():
+                hidden = one_hidden(task, auto, f)
+                log(f"=== ONE with hidden {hidden} ({100 * f:.0f}% of AUTO's neurons), seed {seed}")
+                curve = TestingCurve(task, every, episodes, seed + 500)
+                graph = train_one(task, sum(n.samples for n in auto), seed, log, hidden, curve)
+                save_graph(task, graph, folder, seed)
+                ev = execute(task, graph, curve.starts, curve.seed)
+                rfile.write_text(json.dumps({"fraction": f, "hidden": list(hidden), "seed": seed,
+                                             "samples": graph[0].samples, "final_return": float(ev.returns.mean()),
+                                             "final_success": float(ev.success.mean()), "curve": curve.rows}, indent=1))
+            rows.append(json.loads(rfile.read_text()))
+    _write_sweep(rows, out / "size.csv", out / "size.png", "fraction", "ONE's hidden neurons / AUTO's", log)
+    return rows
+
+
+def _write_sweep(rows: list[dict], csv: Path, png: Path, key: str, label: str, log=print) -> None:
+    cols = [key, "seed", "samples", "final_return", "final_success"]
+    csv.write_text("\n".join([",".join(cols)] + [",".join(str(r[c]) for c in cols) for r in rows]) + "\n")
+    log(f"\n{key:>9} {'seed':>4} {'samples':>9} {'final return':>12} {'success':>8}")
+    for r in rows:
+        log(f"{r[key]:>9g} {r['seed']:>4} {r['samples']:>9,d} {r['final_return']:>12.1f} {100 * r['final_success']:>7.0f}%")
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    xs = sorted({r[key] for r in rows})
+    for ax, metric in zip(axes, ("final_return", "final_success")):
+        for r in rows:
+            ax.plot(xs.index(r[key]), r[metric], "o", color="grey", alpha=0.6)
+        ax.plot(range(len(xs)), [np.mean([r[metric] for r in rows if r[key] == x]) for x in xs], "-", color="C0",
+                label="mean over seeds")
+        ax.set_xticks(range(len(xs)), [f"{x:g}" for x in xs])
+        ax.set_xlabel(label)
+        ax.set_ylabel(metric.replace("_", " ") + " from rho")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=90)
+    plt.close(fig)
+    log(f"{csv} and {png} written")
+
+
+def confusion_report(task: Task, compare_out: Path, seeds: list[int], every: int, episodes: int,
+                     out: Path, log=print) -> list[dict]:
+    """Fig. 3c/d from the comparison's AUTO graphs (trained there if missing): per node, the
+    confusion matrix of "V > V-bar" vs "not failed" before and after the value regression.
+    confusion.csv, confusion.png (seed 0's nodes)."""
+    rows = []
+    for seed in seeds:
+        compare(task, compare_out, [seed], every, episodes, log, methods=("AUTO",), write=False)
+        for k, n in enumerate(load_graph(task, compare_out / f"seed{seed}" / "auto", seed)):
+            for when in ("before", "after"):
+                c = n.confusion[when]
+                (tp, fp), (fn, tn) = c["matrix"]
+                rows.append({"seed": seed, "node": k, "when": when, "v_bar": c["v_bar"], "pred_good_ok": tp,
+                             "pred_good_failed": fp, "pred_bad_ok": fn, "pred_bad_failed": tn,
+                             "accuracy": c["accuracy"]})
+    out.mkdir(parents=True, exist_ok=True)
+    cols = list(rows[0])
+    (out / "confusion.csv").write_text("\n".join([",".join(cols)] + [",".join(str(r[c]) for c in cols)
+                                                                     for r in rows]) + "\n")
+    log(f"\n{'seed':>4} {'node':>4} {'V':>6} {'pred good: ok/failed':>21} {'pred bad: ok/failed':>20} {'accuracy':>9}")
+    for r in rows:
+        log(f"{r['seed']:>4} {r['node']:>4} {r['when']:>6} {r['pred_good_ok']:>11}/{r['pred_good_failed']:<9} "
+            f"{r['pred_bad_ok']:>10}/{r['pred_bad_failed']:<9} {100 * r['accuracy']:>8.0f}%")
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return rows
+    first = [r for r in rows if r["seed"] == seeds[0]]
+    nodes = sorted({r["node"] for r in first})
+    fig, axes = plt.subplots(2, len(nodes), figsize=(2.6 * len(nodes) + 1, 5), squeeze=False)
+    for j, k in enumerate(nodes):
+        for i, when in enumerate(("before", "after")):
+            r = next(r for r in first if r["node"] == k and r["when"] == when)
+            m = np.array([[r["pred_good_ok"], r["pred_good_failed"]], [r["pred_bad_ok"], r["pred_bad_failed"]]])
+            ax = axes[i, j]
+            ax.imshow(m, cmap="Blues", vmin=0, vmax=max(1, m.sum()))
+            for (a, b), n in np.ndenumerate(m):
+                ax.text(b, a, str(n), ha="center", va="center")
+            ax.set_xticks([0, 1], ["not failed", "failed"])
+            ax.set_yticks([0, 1], ["V > V-bar", "V <= V-bar"])
+            ax.set_title(f"node {k}, {when} regression\naccuracy {100 * r['accuracy']:.0f}%", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / "confusion.png", dpi=90)
+    plt.close(fig)
+    log(f"{out / 'confusion.csv'} and {out / 'confusion.png'} written")
+    return rows
+
+
+def _list_of(kind):
+    def parse(text):
+        try:
+            return [kind(x) for x in text.split(",") if x]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}") from None
+    return parse
+
+
+def analysis_main(argv: list[str]) -> int:
+    """python relay.py {compare,alpha,size,confusion} TASK [options]: the paper's comparisons."""
+    p = _Parser(prog=f"relay.py {argv[0]}", description=analysis_main.__doc__)
+    p.add_argument("task", choices=sorted(TASKS))
+    p.add_argument("--seeds", type=_count("--seeds"), default=3, help="number of seeds (default 3)")
+    p.add_argument("--first-seed", type=_count("--seed"), default=0, help="seeds are FIRST .. FIRST+N-1")
+    p.add_argument("--every", type=_count("--every"), help="samples between testing-curve points "
+                   "(default 10 PPO updates)")
+    p.add_argument("--episodes", type=_count("--episodes"), default=20, help="starts per testing-curve point")
+    p.add_argument("--out", type=Path, help=f"output folder (default runs/{argv[0]}-TASK)")
+    if argv[0] == "compare":
+        p.add_argument("--methods", type=_list_of(str), default=list(METHODS), help="comma-separated subset of "
+                       + ",".join(METHODS))
+    if argv[0] == "alpha":
+        p.add_argument("--alphas", type=_list_of(float), default=[0, 1, 10, 30, 100])
+    if argv[0] == "size":
+        p.add_argument("--fractions", type=_list_of(float), default=[0.5, 1.0, 1.5])
+    args = p.parse_args(argv[1:])
+    torch.set_num_threads(1)
+    task = TASKS[args.task]()
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    every = args.every or 10 * task.ppo.n_envs * task.ppo.n_steps
+    out = args.out or Path("runs") / f"{argv[0]}-{task.name}"
+    compare_out = Path("runs") / f"compare-{task.name}" if argv[0] != "compare" else out
+    try:
+        if argv[0] == "compare":
+            bad = [m for m in args.methods if m.upper() not in METHODS]
+            if bad:
+                raise RelayError(f"unknown method(s) {bad}; choose from {','.join(METHODS)}")
+            methods = tuple(m.upper() for m in args.methods)
+            if "MANUAL" in methods and not task.subtasks:
+                raise RelayError(f"task {task.name!r} lists no subtasks for MANUAL; drop it with --methods")
+            compare(task, out, seeds, every, args.episodes, methods=methods)
+        elif argv[0] == "alpha":
+            alpha_sweep(task, out, seeds, args.alphas, every, args.episodes)
+        elif argv[0] == "size":
+            size_sweep(task, out, seeds, args.fractions, every, args.episodes, compare_out)
+        else:
+            confusion_report(task, compare_out, seeds, every, args.episodes, out)
+        return 0
+    except RelayError as e:
+        print(f"relay.py: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\nrelay.py: interrupted; finished runs are saved under {out}; run the same command to continue",
+              file=sys.stderr)
+        return 130
 
 
 # ---------------------------------------------------------------------------------------
@@ -921,7 +1382,13 @@ def _count(name):
     return parse
 
 
+ANALYSES = ("compare", "alpha", "size", "confusion")
+
+
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in ANALYSES:
+        return analysis_main(argv)
     p = _Parser(prog="relay.py", description="Relay networks (Kumar, Ha, Liu, CoRL 2018): learn a graph of PPO "
                 "policies that relay to each other, or evaluate a saved one.")
     p.add_argument("task", choices=sorted(TASKS), help="which task")

@@ -753,7 +753,7 @@ def test_manual_mode_trains_the_listed_subtasks_under_their_env_options(tmp_path
     with pytest.raises(relay.RelayError, match="manual graph"):
         relay.load_graph(task, tmp_path, seed=0, mode="auto")
     with pytest.raises(relay.RelayError, match="no subtasks"):
-        relay.learn_relay_networks(small_task(), tmp_path / "x", mode="manual")
+        relay.learn_relay_networks(small_task(subtasks=None), tmp_path / "x", mode="manual")
 
 
 def test_non_parent_switching_goes_to_the_highest_value_when_the_state_leaves_the_zone():
@@ -839,3 +839,96 @@ def test_cli_renders_the_graph_with_the_node_in_control(tmp_path):
     corner = np.array(gif.convert("RGB"))[2, 2]  # the frame's border has the colour of the node in control
     assert tuple(corner) in [relay.NODE_COLOURS[0], relay.NODE_COLOURS[1]]
     assert run_cli("cartpole", "--render").returncode == 2
+
+
+# ------------------------------------------------------------------ baselines and analyses (paper, Experiments)
+def tiny_compare_task():
+    task = small_task(success_target=2.0)  # never done: every run builds max_nodes = 2 nodes
+    for st in task.subtasks:
+        st.steps = 256
+    return task
+
+
+@pytest.fixture(scope="module")
+def comparison(tmp_path_factory):
+    out = tmp_path_factory.mktemp("compare")
+    task = tiny_compare_task()
+    table = relay.compare(task, out, [0], every=128, episodes=3, log=lambda *_: None)
+    return task, out, table
+
+
+def test_every_baseline_trains_and_records_a_testing_curve(comparison):
+    task, out, table = comparison
+    assert list(table) == list(relay.METHODS)
+    lines = (out / "curves.csv").read_text().splitlines()
+    assert lines[0] == "method,seed,samples,mean_return,success_rate"
+    rows = [l.split(",") for l in lines[1:]]
+    for m in relay.METHODS:
+        samples = [int(r[2]) for r in rows if r[0] == m]
+        assert len(samples) >= 3 and samples == sorted(samples)  # a curve, in training order
+        assert all(0.0 <= float(r[4]) <= 1.0 for r in rows if r[0] == m)
+    auto_samples = table["AUTO"]["samples"][0]
+    assert table["ONE"]["samples"][0] == table["CL"]["samples"][0] == table["NR"]["samples"][0] == auto_samples
+    if pytest.importorskip("matplotlib"):
+        assert (out / "curves.png").read_bytes()[:4] == b"\x89PNG"
+    assert json.loads((out / "summary.json").read_text())["MANUAL"]["nodes"] == [3]  # the listed subtasks
+
+
+def test_one_has_as_many_hidden_neurons_as_the_whole_graph(comparison):
+    task, out, table = comparison
+    auto = relay.load_graph(task, out / "seed0" / "auto", 0)
+    one = relay.load_graph(task, out / "seed0" / "one", 0)
+    assert sum(one[0].agent.hidden) == sum(sum(n.agent.hidden) for n in auto)
+    assert relay.one_hidden(relay.cartpole_task(), [auto[0]] * 3, 1.5) == (288, 288)  # 3 nodes of 64, 150 %
+
+
+def test_nr_pays_no_bonus_never_hands_over_and_runs_the_highest_value(comparison):
+    task, out, _ = comparison
+    auto = relay.load_graph(task, out / "seed0" / "auto", 0)
+    nr = relay.load_graph(task, out / "seed0" / "nr", 0)
+    assert [n.parent for n in nr] == [None, None] and [n.t0 for n in nr] == [True, False]
+    assert [n.samples for n in nr] == [n.samples for n in auto]
+    np.testing.assert_array_equal(nr[1].mu, auto[1].mu)  # AUTO's rho_k
+    obs = task.obs_of_state(task.sample_states(task.mu_rho, task.sigma_node, 16, np.random.default_rng(0)))
+    end, bonus = relay.relay_hook(task, nr, 1)(obs.astype(np.float32))
+    assert not end.any() and np.all(bonus == 0)
+    ro = relay.execute(relay._with(task, switching="max"), nr, task.mu_rho[None], seed=0)
+    v = np.stack([relay.value(n, ro.obs[0]) for n in nr])
+    np.testing.assert_array_equal(ro.active[0], np.argmax(v, 0))  # every step, the highest V
+
+
+def test_cl_is_one_policy_warm_started_through_the_stages(tmp_path):
+    task = tiny_compare_task()
+    auto = relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda *_: None)
+    seen = []
+    real = relay.train_node
+
+    def spy(*a, **kw):
+        seen.append(kw.get("agent"))
+        return real(*a, **kw)
+    relay.train_node = spy
+    try:
+        cl = relay.train_cl(task, auto, seed=0, log=lambda *_: None)
+    finally:
+        relay.train_node = real
+    assert len(cl) == 1 and cl[0].samples == sum(n.samples for n in auto)
+    assert seen[0] is None and seen[1] is cl[0].agent  # stage 1 continued stage 0's policy
+
+
+def test_confusion_matrices_before_and_after_the_value_regression(comparison):
+    task, out, _ = comparison
+    for n in relay.load_graph(task, out / "seed0" / "auto", 0):
+        for when in ("before", "after"):
+            m = np.array(n.confusion[when]["matrix"])
+            assert m.sum() == 100 and 0 <= n.confusion[when]["accuracy"] <= 1
+        assert n.confusion["after"]["v_bar"] == n.v_bar
+    rows = relay.confusion_report(task, out, [0], 128, 3, out / "conf", log=lambda *_: None)
+    assert {r["when"] for r in rows} == {"before", "after"} and (out / "conf" / "confusion.csv").exists()
+
+
+def test_cli_analyses_reject_bad_input_with_exit_code_2():
+    for args, message in [(["compare", "cartpole", "--methods", "AUTO,FOO"], "unknown method"),
+                          (["alpha", "cartpole", "--alphas", "x"], "comma-separated"),
+                          (["compare", "hopper", "--methods", "MANUAL"], "no subtasks")]:
+        p = run_cli(*args)
+        assert p.returncode == 2 and message in p.stderr and "Traceback" not in p.stderr, p.stderr
