@@ -413,6 +413,8 @@ def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray) 
     then apply the parent rule again.
     "max" (the NR baseline's rule): the node whose V(s) is highest, at every step.
     """
+    if task.switching not in ("parent", "any", "max"):
+        raise RelayError(f"task.switching must be 'parent', 'any' or 'max', got {task.switching!r}")
     active = _hand_over(task, graph, active, obs)
     if task.switching == "any" and len(graph) > 1:
         zone, v = zip(*(in_zone(task, n, obs) for n in graph))
@@ -422,8 +424,6 @@ def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray) 
         active = _hand_over(task, graph, active, obs)
     elif task.switching == "max":  # NR's execution: the policy of the highest V, every step
         active = np.argmax(np.stack([value(n, obs) for n in graph]), axis=0)
-    elif task.switching != "parent":
-        raise RelayError(f"task.switching must be 'parent', 'any' or 'max', got {task.switching!r}")
     return active
 
 
@@ -1076,14 +1076,22 @@ def plot_curves(results: list[dict], path: Path, every: int) -> bool:
 
 
 def alpha_sweep(task: Task, out: Path, seeds: list[int], alphas: list[float], every: int, episodes: int,
-                log=print) -> list[dict]:
+                log=print, compare_out: Path | None = None) -> list[dict]:
     """Final testing return and success of AUTO for each alpha of Eq. 4 (alpha = 0: no bonus,
-    but still the hand-over termination). alpha.csv, alpha.png."""
+    but still the hand-over termination). alpha.csv, alpha.png. The task's own alpha is the
+    comparison's AUTO run (same seed, same training), reused from `compare_out` if there."""
     rows = []
     for a in alphas:
         for seed in seeds:
             folder = out / f"alpha{a:g}" / f"seed{seed}"
             rfile = folder / "result.json"
+            same = compare_out / f"seed{seed}" / "auto" / "result.json" if compare_out else None
+            if a == task.alpha and same is not None and same.exists() and not rfile.exists():
+                r = json.loads(same.read_text())
+                folder.mkdir(parents=True, exist_ok=True)
+                rfile.write_text(json.dumps({"alpha": a, "seed": seed, "nodes": r["nodes"], "samples": r["samples"],
+                                             "final_return": r["final_return"], "final_success": r["final_success"],
+                                             "curve": r["curve"], "from": str(same)}, indent=1))
             if not rfile.exists():
                 log(f"=== alpha {a:g}, seed {seed}")
                 if (folder / "graph.json").exists():
@@ -1249,7 +1257,7 @@ def analysis_main(argv: list[str]) -> int:
                 raise RelayError(f"task {task.name!r} lists no subtasks for MANUAL; drop it with --methods")
             compare(task, out, seeds, every, args.episodes, methods=methods)
         elif argv[0] == "alpha":
-            alpha_sweep(task, out, seeds, args.alphas, every, args.episodes)
+            alpha_sweep(task, out, seeds, args.alphas, every, args.episodes, compare_out=compare_out)
         elif argv[0] == "size":
             size_sweep(task, out, seeds, args.fractions, every, args.episodes, compare_out)
         else:

@@ -775,6 +775,7 @@ def test_non_parent_switching_goes_to_the_highest_value_when_the_state_leaves_th
     back = np.flatnonzero((active[:-1] == 1) & (active[1:] == 0)) + 1
     assert len(back) and np.all(zone0[back])  # and back to node 0 by the parent rule, inside its zone
     np.testing.assert_array_equal(active == 1, ~zone0)
+    assert np.all(relay.execute(task, graph[:1], start, seed=0).active[0] == 0)  # one node: nothing to switch to
 
 
 def test_a_state_that_ends_the_roots_episode_is_outside_its_zone():
