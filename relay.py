@@ -692,19 +692,27 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
 
 
 def _handover_calibration(task: Task, graph: list[Node], k: int, ro: Rollouts) -> str:
-    """For a log line: where node k handed over to its parent p, V_p(s_tf) against the
-    discounted return that actually followed (a V_p that the child exploits shows up as
-    V far above the return)."""
+    """For a log line: where node k handed over to its parent p, V_p(s_tf) against what V_p
+    estimates and the rollout then got: p's discounted Eq. 4 return from s_tf (rewards while
+    p was in control, plus alpha * V of p's parent where p handed over in turn). A V_p that
+    the child exploits shows up as V far above that return."""
     p = graph[k].parent
     if p is None:
         return ""
+    gamma, pp = task.ppo.gamma, graph[p].parent
     v, g = [], []
     for obs, act, rew in zip(ro.obs, ro.active, ro.rewards):
         tf = np.flatnonzero(act != k)
-        if len(tf):
-            t = int(tf[0])
-            v.append(float(value(graph[p], obs[t:t + 1])[0]))
-            g.append(float(np.sum(rew[t:] * task.ppo.gamma ** np.arange(len(rew) - t))))
+        if not len(tf):
+            continue
+        t = int(tf[0])
+        out = np.flatnonzero(act[t:] != p)  # p hands over to its parent (control moves on) ...
+        end = t + int(out[0]) if len(out) else len(rew)
+        ret = float(np.sum(rew[t:end] * gamma ** np.arange(end - t)))
+        if len(out) and pp is not None:  # ... with its Eq. 4 bonus
+            ret += gamma ** (end - t - 1) * task.alpha * float(value(graph[pp], obs[end:end + 1])[0])
+        v.append(float(value(graph[p], obs[t:t + 1])[0]))
+        g.append(ret)
     if not v:
         return "  no hand-over"
     return f"  hand-over {len(v)}/{len(ro.obs)}: V_{p} {np.mean(v):.1f} vs return after {np.mean(g):.1f}"
