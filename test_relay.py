@@ -933,3 +933,29 @@ def test_cli_analyses_reject_bad_input_with_exit_code_2():
                           (["compare", "hopper", "--methods", "MANUAL"], "no subtasks")]:
         p = run_cli(*args)
         assert p.returncode == 2 and message in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+def test_a_node_that_spends_its_budget_keeps_its_best_evaluated_policy():
+    calls = {"n": 0}
+
+    def success(obs, failed):  # the first check's 2 episodes succeed, nothing after: the best is update 1
+        calls["n"] += 1
+        return calls["n"] <= 2
+    task = small_task(success=success, node_eval_every=1, root_steps=384)  # 3 updates of 128
+    snapshots = {}
+    graph = []
+    on_update = lambda samples: snapshots.setdefault(samples, [p.detach().clone() for p in graph[0].agent.pi.parameters()])
+    node = relay.train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None,
+                            on_update=on_update)
+    assert node.samples == 384
+    for kept, now in zip(snapshots[128], node.agent.pi.parameters()):
+        torch.testing.assert_close(kept, now)  # the policy after update 1, not after update 3
+    assert any((a != b).any() for a, b in zip(snapshots[384], node.agent.pi.parameters()))
+
+
+def test_a_node_without_progress_stops_after_patience_checks():
+    task = small_task(success=lambda obs, failed: False, node_eval_every=1, root_steps=128 * 10, patience=2)
+    lines = []
+    node = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lines.append)
+    assert node.samples == 128 * 3  # best at the first check, then 2 checks without a better one
+    assert any("no better chain success for 2 checks" in l for l in lines)
