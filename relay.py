@@ -665,10 +665,10 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
     finally:
         ppo.close()
     if streak[0] < 2 and best["state"] is not None and best["rate"] > best["last"]:
-        # the budget ran out before the node was done: keep its best evaluated policy (REFERENCE.md:
-        # PPO runs peak and collapse), not the last one
+        # budget or patience ran out before the node was done: keep its best evaluated policy
+        # (REFERENCE.md: PPO runs peak and collapse), not the last one
         agent.load_state_dict(best["state"])
-        log(f"[{label}] budget spent; keeping the policy of update {best['update']} (chain success "
+        log(f"[{label}] not done; keeping the policy of update {best['update']} (chain success "
             f"{100 * best['rate']:.1f}% vs {100 * best['last']:.1f}% at the end)")
     node.samples = ppo.samples
     # "additional regression on the value function" (paper, Analyses): fit V_k to the
