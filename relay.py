@@ -152,11 +152,17 @@ def cartpole_task() -> Task:
 
 
 # --- planar robots: get up from lying on the back, recover from a push (Appendices B.2-B.4)
+def robot_up(cls, obs: np.ndarray) -> np.ndarray:
+    """(T,) whether the torso is inside the root's bounds: above cls.root_height[0], |theta| < cls.root_angle."""
+    return (obs[:, 0] > cls.root_height[0]) & (np.abs(obs[:, 1]) < cls.root_angle)
+
+
 def robot_forward_distance(cls) -> Callable[[np.ndarray], float]:
-    """Torso forward distance of an episode (T+1, obs_dim): the observed x_dot integrated
-    over the control steps (observations carry no x)."""
+    """Forward distance walked upright in an episode (T+1, obs_dim): the observed torso
+    x_dot integrated over the control steps that end with the torso up (observations carry
+    no x; sliding or crawling on the ground does not count)."""
     i_xdot = len(cls.links) + 1  # obs = [y, theta, q(J), x_dot, ...], J = links - 1
-    return lambda obs: float(np.sum(obs[1:, i_xdot]) * cls.dt)
+    return lambda obs: float(np.sum(obs[1:, i_xdot] * robot_up(cls, obs[1:])) * cls.dt)
 
 
 def robot_success(cls, min_distance: float = 1.0) -> Callable[[np.ndarray, bool], bool]:
@@ -169,7 +175,7 @@ def robot_success(cls, min_distance: float = 1.0) -> Callable[[np.ndarray, bool]
     def success(obs: np.ndarray, failed: bool) -> bool:
         if failed:
             return False
-        up = (obs[:, 0] > cls.root_height[0]) & (np.abs(obs[:, 1]) < cls.root_angle)
+        up = robot_up(cls, obs)
         if not up.any():
             return False
         after = obs[int(np.argmax(up)):]
