@@ -108,6 +108,7 @@ class Task:
     patience: int | None = None  # also stop a node after this many checks without a better chain success
     confusion_episodes: int = 0  # > 0: record Fig. 3c/d confusion matrices for every node (extra rollouts)
     trust_z: float | None = None  # a zone holds only states within this many std of its node's training data
+    handover_regression: bool = False  # our addition: refit V_parent on the child's hand-over states at every check
     distance: Callable[[np.ndarray], float] | None = None  # forward distance of an episode (T+1, obs_dim), reported
     subtasks: list[Subtask] | None = None  # MANUAL mode: the nodes, in training order
     mode: str = "auto"  # "auto": Alg. 1 with Eq. 3; "manual": train `subtasks`
@@ -209,7 +210,7 @@ def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
         root_termination=lambda obs: cls.root_failed(np.hstack([np.zeros((len(obs), 1)), obs])),
         success=robot_success(cls), distance=robot_forward_distance(cls), obs_names=obs_names,
         root_steps=600_000, node_steps=1_500_000, min_steps=300_000, patience=6, node_success=0.8, node_eval_every=25,
-        trust_z=4.0,
+        trust_z=4.0, handover_regression=True,
         node_eval_episodes=16, max_nodes=5, success_target=0.8,
     )
     for k, v in overrides.items():
@@ -632,6 +633,14 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
                 t0=uses_t0 and parent is None, env_kwargs=env_kwargs)
     graph.append(node)
     fns = [lambda: StartFrom(task.make_env(**env_kwargs), task, node.mu, node.sigma) for _ in range(task.ppo.n_envs)]
+    handover_data = None
+    if task.handover_regression and parent is not None:
+        # the parent's own regression data, so that fitting it to hand-over states does not
+        # make it forget its own start distribution
+        own = _rollouts(task, graph, task.sample_states(graph[parent].mu, math.sqrt(1.5) * graph[parent].sigma,
+                                                        task.regression_episodes, np.random.default_rng(seed + 6)),
+                        seed + 6, parent, single_node=True)
+        handover_data = [regression_targets(task, graph[parent], own)]
     ppo = PPO(fns, task.ppo, agent=agent, step_hook=relay_hook(task, graph, k), seed=seed)
     budget = budget or (task.root_steps if parent is None else task.node_steps)
     label = label or f"node {k}"
@@ -658,6 +667,10 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
         rate = ro.success.mean()
         streak[0] = streak[0] + 1 if rate >= task.node_success else 0
         log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%" + _handover_calibration(task, graph, k, ro))
+        if handover_data is not None:  # our addition (task.handover_regression): V_parent learns what it gets there
+            handover_data.append(handover_targets(task, graph, k, ro))
+            X, Y = (np.concatenate(z) for z in zip(*handover_data))
+            fit_value(graph[parent].agent, X, Y, seed=seed + info["update"])
         best["last"] = rate
         if rate > best["rate"]:
             best.update(rate=rate, update=info["update"], state=copy.deepcopy(agent.state_dict()))
@@ -697,31 +710,56 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
     return node
 
 
-def _handover_calibration(task: Task, graph: list[Node], k: int, ro: Rollouts) -> str:
-    """For a log line: where node k handed over to its parent p, V_p(s_tf) against what V_p
-    estimates and the rollout then got: p's discounted Eq. 4 return from s_tf (rewards while
-    p was in control, plus alpha * V of p's parent where p handed over in turn). A V_p that
-    the child exploits shows up as V far above that return."""
-    p = graph[k].parent
-    if p is None:
-        return ""
-    gamma, pp = task.ppo.gamma, graph[p].parent
-    v, g = [], []
-    for obs, act, rew in zip(ro.obs, ro.active, ro.rewards):
-        tf = np.flatnonzero(act != k)
-        if not len(tf):
+def handover_segments(task: Task, graph: list[Node], k: int, ro: Rollouts) -> list[tuple[np.ndarray, np.ndarray]]:
+    """From graph-execution rollouts `ro` that started at node k: for each rollout where k
+    handed over to its parent p, (obs (n, obs_dim), discounted Eq. 4 return-to-go (n,)) of
+    the steps p was in control, i.e. what V_p is meant to predict there: p's rewards, plus
+    alpha * V of p's parent where p handed over in turn, or gamma * V_p at a time-limit cut,
+    or 0 at a failure."""
+    p, gamma = graph[k].parent, task.ppo.gamma
+    pp = graph[p].parent
+    segments = []
+    for obs, act, rew, failed in zip(ro.obs, ro.active, ro.rewards, ro.failed):
+        tf = np.flatnonzero(act[:len(rew)] != k)
+        if not len(tf) or act[tf[0]] != p:
             continue
         t = int(tf[0])
-        out = np.flatnonzero(act[t:] != p)  # p hands over to its parent (control moves on) ...
+        out = np.flatnonzero(act[t:len(rew)] != p)
         end = t + int(out[0]) if len(out) else len(rew)
-        ret = float(np.sum(rew[t:end] * gamma ** np.arange(end - t)))
-        if len(out) and pp is not None:  # ... with its Eq. 4 bonus
-            ret += gamma ** (end - t - 1) * task.alpha * float(value(graph[pp], obs[end:end + 1])[0])
-        v.append(float(value(graph[p], obs[t:t + 1])[0]))
-        g.append(ret)
-    if not v:
+        if len(out) and pp is not None and act[end] == pp:  # p handed over: Eq. 4 bonus on its last step
+            g = task.alpha * float(value(graph[pp], obs[end:end + 1])[0])
+        elif not len(out) and not failed:  # cut by the time limit: bootstrap
+            g = gamma * float(value(graph[p], obs[end:end + 1])[0])
+        else:
+            g = 0.0
+        y = np.zeros(end - t)
+        for i in reversed(range(end - t)):
+            g = rew[t + i] + (gamma * g if i < end - t - 1 else g)
+            y[i] = g
+        segments.append((obs[t:end], y))
+    return segments
+
+
+def handover_targets(task: Task, graph: list[Node], k: int, ro: Rollouts) -> tuple[np.ndarray, np.ndarray]:
+    """handover_segments, concatenated: regression data for V of node k's parent."""
+    segs = handover_segments(task, graph, k, ro)
+    if not segs:
+        return np.zeros((0, ro.obs[0].shape[1]), np.float32), np.zeros(0)
+    return np.concatenate([s[0] for s in segs]), np.concatenate([s[1] for s in segs])
+
+
+def _handover_calibration(task: Task, graph: list[Node], k: int, ro: Rollouts) -> str:
+    """For a log line: at the states where node k handed over to its parent p, V_p against
+    the return p then got. A V_p that the child exploits shows up as V far above it."""
+    if graph[k].parent is None:
+        return ""
+    segs = handover_segments(task, graph, k, ro)
+    if not segs:
         return "  no hand-over"
-    return f"  hand-over {len(v)}/{len(ro.obs)}: V_{p} {np.mean(v):.1f} vs return after {np.mean(g):.1f}"
+    p = graph[k].parent
+    v = value(graph[p], np.stack([s[0][0] for s in segs]))
+    return (f"  hand-over {len(segs)}/{len(ro.obs)}: V_{p} {np.mean(v):.1f} vs return after "
+            f"{np.mean([s[1][0] for s in segs]):.1f}")
 
 
 def confusion_matrices(task: Task, graph: list[Node], k: int, v_net_before: torch.nn.Module, th: dict,

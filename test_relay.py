@@ -959,3 +959,31 @@ def test_a_node_without_progress_stops_after_patience_checks():
     node = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lines.append)
     assert node.samples == 128 * 3  # best at the first check, then 2 checks without a better one
     assert any("no better chain success for 2 checks" in l for l in lines)
+
+
+def test_handover_regression_targets_are_the_parents_return_after_the_handover():
+    task = relay.cartpole_task()
+    graph = two_node_graph(task, 0.0)
+    graph[0].v_bar = float(relay.value(graph[0], task.obs_of_state(np.array([[0, 1.0, 0, 0]])).astype(np.float32))[0])
+    ro = relay.execute(task, graph, np.array([[0, 1.5, 0, -6.0], [0, -1.5, 0, 6.0]]), seed=0, start_node=1)
+    segs = relay.handover_segments(task, graph, 1, ro)
+    assert len(segs) == 2
+    gamma = task.ppo.gamma
+    for (X, Y), obs, act, rew in zip(segs, ro.obs, ro.active, ro.rewards):
+        t = int(np.argmax(act != 1))
+        np.testing.assert_array_equal(X, obs[t:len(rew)])  # the root's steps, to the time limit
+        n = len(rew) - t
+        expected = np.sum(rew[t:] * gamma ** np.arange(n)) + gamma ** n * relay.value(graph[0], obs[-1:])[0]
+        assert Y[0] == pytest.approx(expected, rel=1e-9)  # bootstrapped at the cut
+
+
+def test_handover_regression_refits_the_parent_while_the_child_trains(tmp_path):
+    task = small_task(handover_regression=True, success_target=2.0)
+    graph = relay.learn_relay_networks(task, tmp_path / "a", seed=0, log=lambda *_: None, max_nodes=1)
+    before = [p.detach().clone() for p in graph[0].agent.v.parameters()]
+    pi_before = [p.detach().clone() for p in graph[0].agent.pi.parameters()]
+    graph = relay.learn_relay_networks(task, tmp_path / "a", seed=0, resume=True, log=lambda *_: None)
+    assert len(graph) == 2
+    assert any((a != b).any() for a, b in zip(before, graph[0].agent.v.parameters()))  # V_0 was refitted ...
+    for a, b in zip(pi_before, graph[0].agent.pi.parameters()):
+        torch.testing.assert_close(a, b)  # ... pi_0 was not
