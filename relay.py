@@ -26,6 +26,7 @@ import copy
 import json
 import math
 import os
+import shutil
 import sys
 import time
 import warnings
@@ -1150,7 +1151,18 @@ def alpha_sweep(task: Task, out: Path, seeds: list[int], alphas: list[float], ev
                     for f in folder.iterdir():
                         f.unlink()
                 curve = TestingCurve(task, every, episodes, seed + 500)
-                graph = learn_relay_networks(_with(task, alpha=a), folder, seed, log=log, curve=curve)
+                root = compare_out / f"seed{seed}" / "auto" if compare_out else None
+                resume = root is not None and (root / "graph.json").exists()
+                if resume:  # alpha does not touch the root (it has no bonus): start from the comparison's
+                    folder.mkdir(parents=True, exist_ok=True)
+                    meta = json.loads((root / "graph.json").read_text())
+                    meta["nodes"] = meta["nodes"][:1]
+                    shutil.copy(root / "node_0.pt", folder / "node_0.pt")
+                    (folder / "graph.json").write_text(json.dumps(meta))
+                    curve.rows = [r for r in json.loads((root / "result.json").read_text())["curve"]
+                                  if r["samples"] <= meta["nodes"][0]["samples"]]
+                    curve.next = (curve.rows[-1]["samples"] // every + 1) * every if curve.rows else every
+                graph = learn_relay_networks(_with(task, alpha=a), folder, seed, log=log, curve=curve, resume=resume)
                 ev = execute(task, graph, curve.starts, curve.seed)
                 rfile.write_text(json.dumps({"alpha": a, "seed": seed, "nodes": len(graph),
                                              "samples": int(sum(n.samples for n in graph)),

@@ -987,3 +987,16 @@ def test_handover_regression_refits_the_parent_while_the_child_trains(tmp_path):
     assert any((a != b).any() for a, b in zip(before, graph[0].agent.v.parameters()))  # V_0 was refitted ...
     for a, b in zip(pi_before, graph[0].agent.pi.parameters()):
         torch.testing.assert_close(a, b)  # ... pi_0 was not
+
+
+def test_alpha_sweep_reuses_the_comparison_and_shares_its_root(comparison):
+    task, out, table = comparison
+    rows = relay.alpha_sweep(task, out / "alpha", [0], [0.0, task.alpha], 128, 3, log=lambda *_: None,
+                             compare_out=out)
+    by_alpha = {r["alpha"]: r for r in rows}
+    assert by_alpha[task.alpha]["final_return"] == table["AUTO"]["final_return"][0]  # the same run
+    auto = relay.load_graph(task, out / "seed0" / "auto", 0)
+    a0 = relay.load_graph(task, out / "alpha" / "alpha0" / "seed0", 0)
+    obs = task.obs_of_state(task.sample_states(task.mu_rho0, task.sigma_rho0, 8, np.random.default_rng(0)))
+    np.testing.assert_array_equal(auto[0].agent.act(obs.astype(np.float32)), a0[0].agent.act(obs.astype(np.float32)))
+    assert (out / "alpha" / "alpha.csv").read_text().startswith("alpha,seed,samples,final_return,final_success")
