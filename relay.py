@@ -1120,6 +1120,7 @@ def plot_curves(results: list[dict], path: Path, every: int) -> bool:
     axes[1].set_ylabel("success rate from rho")
     for ax in axes:
         ax.set_xlabel("training samples")
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(3, 3))
     axes[1].legend(fontsize=8)
     fig.suptitle("testing curves: the controller so far on the original task (line: mean; band: min-max over seeds)")
     fig.tight_layout()
