@@ -715,8 +715,8 @@ def handover_segments(task: Task, graph: list[Node], k: int, ro: Rollouts) -> li
     """From graph-execution rollouts `ro` that started at node k: for each rollout where k
     handed over to its parent p, (obs (n, obs_dim), discounted Eq. 4 return-to-go (n,)) of
     the steps p was in control, i.e. what V_p is meant to predict there: p's rewards, plus
-    alpha * V of p's parent where p handed over in turn, or gamma * V_p at a time-limit cut,
-    or 0 at a failure."""
+    alpha * V of p's parent where p handed over in turn, or gamma * V_p where p's control was
+    cut (the time limit, or a non-parent switch), or 0 at a failure."""
     p, gamma = graph[k].parent, task.ppo.gamma
     pp = graph[p].parent
     segments = []
@@ -729,7 +729,7 @@ def handover_segments(task: Task, graph: list[Node], k: int, ro: Rollouts) -> li
         end = t + int(out[0]) if len(out) else len(rew)
         if len(out) and pp is not None and act[end] == pp:  # p handed over: Eq. 4 bonus on its last step
             g = task.alpha * float(value(graph[pp], obs[end:end + 1])[0])
-        elif not len(out) and not failed:  # cut by the time limit: bootstrap
+        elif (len(out) or not failed):  # cut by the time limit or by a non-parent switch: bootstrap
             g = gamma * float(value(graph[p], obs[end:end + 1])[0])
         else:
             g = 0.0
@@ -1463,7 +1463,8 @@ def main(argv=None) -> int:
     if argv and argv[0] in ANALYSES:
         return analysis_main(argv)
     p = _Parser(prog="relay.py", description="Relay networks (Kumar, Ha, Liu, CoRL 2018): learn a graph of PPO "
-                "policies that relay to each other, or evaluate a saved one.")
+                "policies that relay to each other, or evaluate a saved one.",
+                epilog="Comparisons: relay.py {compare,alpha,size,confusion} TASK --help")
     p.add_argument("task", choices=sorted(TASKS), help="which task")
     p.add_argument("--out", type=Path, help="run folder (default runs/TASK)")
     p.add_argument("--seed", type=_count("--seed"), default=0, help="random seed (default 0)")

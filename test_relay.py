@@ -1000,3 +1000,18 @@ def test_alpha_sweep_reuses_the_comparison_and_shares_its_root(comparison):
     obs = task.obs_of_state(task.sample_states(task.mu_rho0, task.sigma_rho0, 8, np.random.default_rng(0)))
     np.testing.assert_array_equal(auto[0].agent.act(obs.astype(np.float32)), a0[0].agent.act(obs.astype(np.float32)))
     assert (out / "alpha" / "alpha.csv").read_text().startswith("alpha,seed,samples,final_return,final_success")
+
+
+def test_handover_targets_bootstrap_where_a_non_parent_switch_cuts_the_parent():
+    task = relay._with(relay.cartpole_task(), switching="any")
+    graph = two_node_graph(task, 0.0)
+    graph[1].agent = value_agent(5, 1, feature=1, scale=-100.0)
+    graph[0].v_bar = float(relay.value(graph[0], task.obs_of_state(np.array([[0, 2.0, 0, 0]])).astype(np.float32))[0])
+    graph[1].v_bar = -1e9
+    ro = relay.execute(task, graph, np.array([[0.0, 0.3, 0.0, 4.0]]), seed=0, start_node=0)
+    (X, Y), = relay.handover_segments(task, graph, 1, ro)  # the root's first stretch, until it switches to node 1
+    obs, act, rew = ro.obs[0], ro.active[0], ro.rewards[0]
+    end = int(np.argmax(act == 1))
+    assert len(X) == end > 0
+    cut = task.ppo.gamma * relay.value(graph[0], obs[end:end + 1])[0]
+    assert Y[-1] == pytest.approx(rew[end - 1] + cut, rel=1e-9)  # bootstrapped, not a failure's 0
