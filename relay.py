@@ -7,14 +7,17 @@ constrained optimisation over its parent's value function (Eq. 3), and is reward
 reaching states the parent's value function calls good, where control is handed over
 (Eq. 4). The file follows the paper's order:
 
-    Task ............. the MDP and the user's choices, as data
+    Task ............. the MDP and the user's choices, as data (cartpole, robots, humanoid)
     Alg. 3 ........... compute_threshold (V-bar by an exhaustive 1-D split)
     Eq. 3 ............ next_mu_rho (scipy SLSQP, torch autograd Jacobians), Appendix D w
     Eq. 4 ............ relay_hook (hand-over termination and bonus alpha * V_parent)
-    Alg. 1 ........... learn_relay_networks, with the additional value regression
-    execution ........ execute (start at the node of highest V, hand over to parents)
-    baselines ........ train_one (ONE: a single policy with the graph's sample budget)
-    CLI .............. python relay.py cartpole [--out DIR] [--seed N] [--resume] [--evaluate DIR]
+    Alg. 1 ........... learn_relay_networks, with the additional value regression;
+                       MANUAL mode (Task.subtasks instead of Eq. 3)
+    execution ........ execute (start at the node of highest V, hand over to parents;
+                       non-parent switching; NR's "max" rule)
+    baselines ........ ONE, NR, CL, testing curves, alpha/size sweeps, confusion matrices
+    CLI .............. python relay.py TASK [--out DIR] [--seed N] [--resume] [--evaluate DIR [--render]]
+                       python relay.py {compare,alpha,size,confusion} TASK [--seeds N]
 
 Units: every V here is in the units of the true discounted return (ppo.Agent.value),
 which is what Eq. 3, Eq. 4 and Alg. 3 compare against.
