@@ -1004,6 +1004,25 @@ def train_cl(task: Task, auto: list[Node], seed: int, log=print, curve: TestingC
     return stage
 
 
+def _pyplot():
+    """matplotlib.pyplot on the file-only Agg backend, or None without the plot extra."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    return plt
+
+
+def _start_afresh(folder: Path) -> None:
+    """An interrupted run left a graph in `folder` without its result: remove it, so the run
+    starts again (its testing curve lived only in memory)."""
+    if (folder / "graph.json").exists():
+        for f in folder.iterdir():
+            f.unlink()
+
+
 METHODS = ("AUTO", "MANUAL", "ONE", "NR", "CL")
 
 
@@ -1032,9 +1051,7 @@ def compare(task: Task, out: Path, seeds: list[int], every: int, episodes: int, 
             curve = TestingCurve(task, every, episodes, seed + 500, exec_task)
             t0 = time.perf_counter()
             if method in ("AUTO", "MANUAL"):
-                if (folder / "graph.json").exists():  # an interrupted run: start this method again
-                    for f in folder.iterdir():
-                        f.unlink()
+                _start_afresh(folder)
                 graph = learn_relay_networks(train_task, folder, seed, log=log, mode=method.lower(), curve=curve)
                 if method == "AUTO":
                     auto = graph
@@ -1096,11 +1113,8 @@ def write_comparison(results: list[dict], out: Path, every: int, log=print) -> d
 def plot_curves(results: list[dict], path: Path, every: int) -> bool:
     """Mean (line) and min-max over seeds (band) of each method's testing curve, on a common
     grid of `every` samples (each seed interpolated within its own range). False without matplotlib."""
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = _pyplot()
+    if plt is None:
         return False
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for i, m in enumerate(dict.fromkeys(r["method"] for r in results)):
@@ -1151,9 +1165,7 @@ def alpha_sweep(task: Task, out: Path, seeds: list[int], alphas: list[float], ev
                                              "curve": r["curve"], "from": str(same)}, indent=1))
             if not rfile.exists():
                 log(f"=== alpha {a:g}, seed {seed}")
-                if (folder / "graph.json").exists():
-                    for f in folder.iterdir():
-                        f.unlink()
+                _start_afresh(folder)
                 curve = TestingCurve(task, every, episodes, seed + 500)
                 root = compare_out / f"seed{seed}" / "auto" if compare_out else None
                 resume = root is not None and (root / "graph.json").exists()
@@ -1209,11 +1221,8 @@ def _write_sweep(rows: list[dict], csv: Path, png: Path, key: str, label: str, l
     log(f"\n{key:>9} {'seed':>4} {'samples':>9} {'final return':>12} {'success':>8}")
     for r in rows:
         log(f"{r[key]:>9g} {r['seed']:>4} {r['samples']:>9,d} {r['final_return']:>12.1f} {100 * r['final_success']:>7.0f}%")
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = _pyplot()
+    if plt is None:
         return
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
     xs = sorted({r[key] for r in rows})
@@ -1255,11 +1264,8 @@ def confusion_report(task: Task, compare_out: Path, seeds: list[int], every: int
     for r in rows:
         log(f"{r['seed']:>4} {r['node']:>4} {r['when']:>6} {r['pred_good_ok']:>11}/{r['pred_good_failed']:<9} "
             f"{r['pred_bad_ok']:>10}/{r['pred_bad_failed']:<9} {100 * r['accuracy']:>8.0f}%")
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = _pyplot()
+    if plt is None:
         return rows
     first = [r for r in rows if r["seed"] == seeds[0]]
     nodes = sorted({r["node"] for r in first})
@@ -1346,11 +1352,8 @@ def analysis_main(argv: list[str]) -> int:
 def plot_rollouts(ro: Rollouts, path: Path, n: int = 5, obs_names: list[str] | None = None) -> bool:
     """PNG of the first n evaluation rollouts: each observation entry over time, coloured
     by the node in control, so the hand-overs are visible. False if matplotlib is missing."""
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = _pyplot()
+    if plt is None:
         return False
     obs_dim = ro.obs[0].shape[1]
     fig, axes = plt.subplots(obs_dim, 1, figsize=(8, 1.6 * obs_dim), sharex=True)
