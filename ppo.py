@@ -280,14 +280,15 @@ class PPO:
                 ratio = torch.exp(logp - logps[sl])
                 pg_loss = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a).mean()
                 v_loss = 0.5 * ((v - rets[sl]) ** 2).mean()
-                ent = (agent.log_std + 0.5 * np.log(2 * np.pi * np.e)).sum()  # Gaussian entropy, state-independent
-                loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * ent
+                loss = pg_loss + cfg.vf_coef * v_loss
+                if cfg.ent_coef:  # the Gaussian's entropy is state-independent; off by default (a speed-up)
+                    loss = loss - cfg.ent_coef * (agent.log_std + 0.5 * np.log(2 * np.pi * np.e)).sum()
                 self.opt.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
                 self.opt.step()
-                stats.append(torch.stack([pg_loss.detach(), v_loss.detach()]))
-        pg, vl = torch.stack(stats).mean(0).tolist()
+                stats += [pg_loss.detach(), v_loss.detach()]
+        pg, vl = torch.stack(stats).view(-1, 2).mean(0).tolist()
         if not np.isfinite(pg + vl):  # checked once per update: a NaN loss makes every later one NaN too
             raise NonFiniteError("non-finite loss (NaN or inf) during PPO training")
         return {"pg_loss": pg, "v_loss": vl}

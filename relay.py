@@ -117,6 +117,11 @@ class Task:
     subtasks: list[Subtask] | None = None  # MANUAL mode: the nodes, in training order
     mode: str = "auto"  # "auto": Alg. 1 with Eq. 3; "manual": train `subtasks`
     switching: str = "parent"  # execution: "parent" (to the parent only), "any" (also non-parent), "max" (NR)
+    angles: tuple = ()  # state entries that are angles: differences wrapped to [-pi, pi) (Eq. 3, Alg. 2's KL)
+    chain_roots: list = field(default_factory=list)  # Alg. 2: (mu, sigma) of each chain's rho_0, in order
+    merge_epsilon: float = 0.5  # Alg. 2 line 16: merge when D_KL(rho_N~ || rho_{k+1}) < epsilon, see `kl_gaussians`
+    edge_choice: str = "value"  # Alg. 2: a merged node picks an edge by "value" (highest V) or at "random"
+    direction: Callable[[np.ndarray], str] | None = None  # which way an episode (T+1, obs_dim) went, per chain
 
     def sample_states(self, mu, sigma, n: int, rng: np.random.Generator) -> np.ndarray:
         """n states from N(mu, diag(sigma^2)), clipped to the state box (and made physically
@@ -124,11 +129,33 @@ class Task:
         s = np.clip(mu + sigma * rng.standard_normal((n, len(mu))), self.state_low, self.state_high)
         return s if self.valid_state is None else self.valid_state(s)
 
+    def difference(self, a, b, xp=np):
+        """a - b with the angle entries wrapped to [-pi, pi): a pendulum at theta = pi and at
+        -pi is one pose (numpy, or differentiable torch with xp=torch)."""
+        d = a - b
+        if not self.angles:
+            return d
+        mask = np.zeros(len(self.mu_rho), bool)
+        mask[list(self.angles)] = True
+        if xp is np:
+            return np.where(mask, np.arctan2(np.sin(d), np.cos(d)), d)
+        return torch.where(torch.as_tensor(mask), torch.atan2(torch.sin(d), torch.cos(d)), d)
+
 
 # --- cartpole swing-up (Appendix B.1) ----------------------------------------------------
 def cartpole_success(obs: np.ndarray, failed: bool) -> bool:
     """Still on the track at the time limit, pole within ~18 deg of upright for the last 1 s."""
     return (not failed) and len(obs) > 50 and bool(np.all(obs[-50:, 1] > 0.95))
+
+
+def cartpole_side(obs: np.ndarray) -> str:
+    """The side the pole is caught from: sin theta where it last came within 45 deg of upright
+    (theta > 0 leans the pole towards -x, "left")."""
+    up = obs[:, 1] > math.cos(math.pi / 4)
+    entries = np.flatnonzero(up[1:] & ~up[:-1]) + 1
+    if not len(entries):
+        return "upright throughout" if up.all() else "never up"
+    return "left" if obs[entries[-1], 2] > 0 else "right"
 
 
 def cartpole_task() -> Task:
@@ -153,6 +180,11 @@ def cartpole_task() -> Task:
         subtasks=[Subtask(np.zeros(4), np.array([0.3, 0.8, 0.5, 1.5]), None),
                   Subtask(np.array([0.0, pi / 2, 0.0, 0.0]), np.array([0.3, 0.8, 0.5, 1.5]), 0),
                   Subtask(np.array([0.0, pi, 0.0, 0.0]), np.array([0.3, 0.8, 0.5, 1.5]), 1)],
+        angles=(1,), direction=cartpole_side,
+        # Alg. 2 (--chains 2): the first root leans right (theta < 0: towards +x), the second
+        # left; narrower in theta than rho_0, so that each root's good zone lies on its side
+        chain_roots=[(np.array([0.0, -0.5, 0.0, 0.0]), np.array([0.3, 0.4, 0.5, 1.5])),
+                     (np.array([0.0, 0.5, 0.0, 0.0]), np.array([0.3, 0.4, 0.5, 1.5]))],
     )
 
 
@@ -264,6 +296,8 @@ class Node:
     zone: np.ndarray | None = None  # Alg. 3's sampled starts with V_k > V-bar_k: Eq. 3's search starts
     env_kwargs: dict = field(default_factory=dict)  # env options pi_k trained under (MANUAL subtasks)
     confusion: dict | None = None  # Fig. 3c/d confusion matrices, when task.confusion_episodes > 0
+    chain: int = 0  # Alg. 2: the chain i this node (or edge) was trained in
+    edge_of: int | None = None  # Alg. 2 merge: this entry is a second edge of node edge_of (starts from its rho)
 
 
 def _uses_t0(node: Node) -> bool:
@@ -319,7 +353,7 @@ class Rollouts:
 
 def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_node: int | None,
               single_node: bool, deterministic: bool = True, frame_every: int = 0,
-              env_kwargs: dict | None = None) -> Rollouts:
+              env_kwargs: dict | None = None, among: list[int] | None = None) -> Rollouts:
     """Roll out from `starts` (B, d).
 
     single_node=False: execute the graph (section "Applying Relay Networks"): begin at
@@ -332,6 +366,10 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, star
     frame_every > 0: also keep an rgb_array frame every that many steps (for a video).
     env_kwargs: the env options to run in (default: node start_node's own when single_node,
     the original task's otherwise).
+    among: the graph entries this execution may use (one chain of Alg. 2's graph, see
+    `chain_entries`; default all): with start_node None it begins at the highest V among them.
+    Where control reaches a merged node (Alg. 2), it picks one of the node's edges that are
+    among them, by task.edge_choice.
     """
     B = len(starts)
     if env_kwargs is None:
@@ -341,13 +379,20 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, star
     env_list = [task.make_env(**env_kwargs) for _ in range(B)]
     obs = np.stack([task.reset_to(e, s, seed + i) for i, (e, s) in enumerate(zip(env_list, starts))]).astype(np.float32)
     gen = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng(seed)  # Alg. 2's random edge choice
     gamma = task.ppo.gamma
+    allowed = np.ones(len(graph), bool)
+    if among is not None:
+        allowed[:] = False
+        allowed[list(among)] = True
     if start_node is None:
-        active = np.argmax(np.stack([value(n, obs) for n in graph]), axis=0)
+        first = np.flatnonzero(allowed)
+        active = first[np.argmax(np.stack([value(graph[k], obs) for k in first]), axis=0)]
+        active = _choose_edge(task, graph, active, obs, np.ones(B, bool), rng, allowed)
     else:
         active = np.full(B, start_node)
     if not single_node:
-        active = _switch(task, graph, active, obs)
+        active = _switch(task, graph, active, obs, rng, allowed)
     alive = np.ones(B, bool)
     ret, disc, failed, handed = np.zeros(B), np.zeros(B), np.zeros(B, bool), np.zeros(B, bool)
     obs_hist, act_hist, rew_hist = [[o.copy()] for o in obs], [[a] for a in active], [[] for _ in range(B)]
@@ -380,7 +425,7 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, star
                 handed |= ended  # ... a hand-over is not
             env_end |= ended
         else:
-            active = _switch(task, graph, active, obs)
+            active = _switch(task, graph, active, obs, rng, allowed)
         for i in np.flatnonzero(stepped):
             obs_hist[i].append(obs[i].copy())
             act_hist[i].append(active[i])
@@ -397,24 +442,57 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, star
                     [np.array(r) for r in rew_hist], frames, np.asarray(starts))
 
 
-def _hand_over(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray) -> np.ndarray:
+def edges_of(graph: list[Node]) -> dict[int, list[int]]:
+    """Alg. 2's merged nodes: node j -> the graph entries that are its edges, [j, e, ...] (an
+    entry e with e.edge_of == j starts from j's rho and relays to another chain)."""
+    out = {}
+    for e, n in enumerate(graph):
+        if n.edge_of is not None:
+            out.setdefault(n.edge_of, [n.edge_of]).append(e)
+    return out
+
+
+def _choose_edge(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray, entered: np.ndarray,
+                 rng: np.random.Generator, allowed: np.ndarray | None = None) -> np.ndarray:
+    """Where control has just `entered` (B,) a merged node, pick which of its edges (which
+    parent's strategy) to follow: the one whose V(s) is highest, or one at random (Alg. 2,
+    task.edge_choice), among the `allowed` entries (K,) bool. Elsewhere `active` is unchanged."""
+    if task.edge_choice not in ("value", "random"):
+        raise RelayError(f"task.edge_choice must be 'value' or 'random', got {task.edge_choice!r}")
+    active = active.copy()
+    for j, entries in edges_of(graph).items():
+        idx = np.flatnonzero(entered & np.isin(active, entries))
+        entries = [e for e in entries if allowed is None or allowed[e]]
+        if not len(idx) or not entries:
+            continue
+        if task.edge_choice == "value":
+            active[idx] = np.asarray(entries)[np.argmax(np.stack([value(graph[e], obs[idx]) for e in entries]), 0)]
+        else:
+            active[idx] = rng.choice(entries, size=len(idx))
+    return active
+
+
+def _hand_over(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray,
+               rng: np.random.Generator | None = None, allowed: np.ndarray | None = None) -> np.ndarray:
     """Move control to the parent while the state is in the parent's zone, V_parent(s) >
-    V-bar_parent (execution rule)."""
+    V-bar_parent (execution rule); a merged parent then picks its edge (Alg. 2)."""
     active = active.copy()
     for _ in range(len(graph)):
         parents = np.array([-1 if graph[k].parent is None else graph[k].parent for k in active])
-        moved = False
+        moved = np.zeros(len(active), bool)
         for p in np.unique(parents[parents >= 0]):
             idx = np.flatnonzero(parents == p)
             good = in_zone(task, graph[p], obs[idx])[0]
             active[idx[good]] = p
-            moved |= bool(good.any())
-        if not moved:
+            moved[idx[good]] = True
+        if not moved.any():
             break
+        active = _choose_edge(task, graph, active, obs, moved, rng or np.random.default_rng(0), allowed)
     return active
 
 
-def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray) -> np.ndarray:
+def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray,
+            rng: np.random.Generator | None = None, allowed: np.ndarray | None = None) -> np.ndarray:
     """The execution rule of task.switching.
 
     "parent": hand over to the parent while V_parent(s) > V-bar_parent.
@@ -426,30 +504,33 @@ def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray) 
     """
     if task.switching not in ("parent", "any", "max"):
         raise RelayError(f"task.switching must be 'parent', 'any' or 'max', got {task.switching!r}")
-    active = _hand_over(task, graph, active, obs)
+    active = _hand_over(task, graph, active, obs, rng, allowed)
     if task.switching == "any" and len(graph) > 1:
         zone, v = zip(*(in_zone(task, n, obs) for n in graph))
         zone, v = np.stack(zone), np.stack(v)  # (K, B)
         left = ~zone[active, np.arange(len(obs))]
         active[left] = np.argmax(v[:, left], axis=0)
-        active = _hand_over(task, graph, active, obs)
+        active = _hand_over(task, graph, active, obs, rng, allowed)
     elif task.switching == "max":  # NR's execution: the policy of the highest V, every step
         active = np.argmax(np.stack([value(n, obs) for n in graph]), axis=0)
     return active
 
 
 def execute(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_node: int | None = None,
-            env_kwargs: dict | None = None) -> Rollouts:
+            env_kwargs: dict | None = None, among: list[int] | None = None) -> Rollouts:
     """Run the relay graph from each start (deterministic policies), in the original task's
-    env or in task.make_env(**env_kwargs)."""
-    return _rollouts(task, graph, starts, seed, start_node, single_node=False, env_kwargs=env_kwargs or {})
+    env or in task.make_env(**env_kwargs); `among`: start only at these nodes (one chain)."""
+    return _rollouts(task, graph, starts, seed, start_node, single_node=False, env_kwargs=env_kwargs or {},
+                     among=among)
 
 
-def evaluate(task: Task, graph: list[Node], seed: int, n: int | None = None) -> Rollouts:
-    """The graph from the ORIGINAL rho on `n` seeded starts (default task.eval_episodes)."""
+def evaluate(task: Task, graph: list[Node], seed: int, n: int | None = None,
+             among: list[int] | None = None) -> Rollouts:
+    """The graph (or the chain `among`) from the ORIGINAL rho on `n` seeded starts (default
+    task.eval_episodes)."""
     rng = np.random.default_rng(seed)
     starts = task.sample_states(task.mu_rho, task.sigma_rho, n or task.eval_episodes, rng)
-    return execute(task, graph, starts, seed)
+    return execute(task, graph, starts, seed, among=among)
 
 
 # ---------------------------------------------------------------------------------------
@@ -498,21 +579,25 @@ def compute_threshold(task: Task, graph: list[Node], k: int, seed: int) -> tuple
 # ---------------------------------------------------------------------------------------
 # Eq. 3: mu_rho_k = argmin_s V_{k-1}(s) + w ||s - mu_rho||^2  s.t. V_{k-1}(s) >= V-bar, C(s) >= 0
 # ---------------------------------------------------------------------------------------
-def appendix_d_w(v_good: np.ndarray, mu_k: np.ndarray, mu_rho: np.ndarray) -> float:
+def appendix_d_w(v_good: np.ndarray, mu_k: np.ndarray, mu_rho: np.ndarray, difference=np.subtract) -> float:
     """Appendix D: w makes w ||s - mu_rho||^2 as large as V on successful states near rho_k.
 
     Our rule: w = mean |V_k(s_i)| over the starts Alg. 3 labelled good, divided by
     ||mu_k - mu_rho||^2, so at the search's start both terms of Eq. 3 are equal.
+    `difference`: s - mu_rho (Task.difference wraps angles).
     """
-    d2 = float(np.sum((mu_k - mu_rho) ** 2))
+    d2 = float(np.sum(difference(mu_k, mu_rho) ** 2))
     return float(np.mean(np.abs(v_good))) / max(d2, 1e-8)
 
 
 def next_mu_rho(V: Callable[[torch.Tensor], torch.Tensor], v_bar: float, x0: np.ndarray, mu_rho: np.ndarray,
-                w: float, constraint: Callable | None = None, bounds=None) -> tuple[np.ndarray, dict]:
+                w: float, constraint: Callable | None = None, bounds=None,
+                difference: Callable | None = None) -> tuple[np.ndarray, dict]:
     """Solve Eq. 3 with scipy SLSQP, Jacobians by torch autograd.
 
     V maps a state tensor (d,) to a scalar tensor; constraint maps (d,) to (m,), >= 0 valid.
+    difference(s, mu_rho, torch): the s - mu_rho of ||s - mu_rho||^2 (default plain; a task
+    with angles wraps them, else theta = -pi would be 2 pi away from a hanging mu_rho = pi).
     x0 is one start (d,) or several (n, d): SLSQP is local, so we run it from each and keep
     the feasible answer with the lowest objective (the argmin of Eq. 3 is global). The
     objective is divided by |V-bar| + 1 so SLSQP sees numbers near 1 whatever the scale of
@@ -520,6 +605,7 @@ def next_mu_rho(V: Callable[[torch.Tensor], torch.Tensor], v_bar: float, x0: np.
     """
     scale = abs(v_bar) + 1.0
     mu_t = torch.as_tensor(mu_rho, dtype=torch.float64)
+    difference = difference or (lambda a, b, xp: a - b)
 
     def with_grad(fn):
         def f(x):
@@ -532,7 +618,7 @@ def next_mu_rho(V: Callable[[torch.Tensor], torch.Tensor], v_bar: float, x0: np.
             return y.detach().numpy(), jac.numpy()
         return f
 
-    objective = with_grad(lambda s: (V(s) + w * ((s - mu_t) ** 2).sum()) / scale)
+    objective = with_grad(lambda s: (V(s) + w * (difference(s, mu_t, torch) ** 2).sum()) / scale)
     v_con = with_grad(lambda s: (V(s) - v_bar) / scale)  # V_{k-1}(s) >= V-bar_{k-1}
     cons = [{"type": "ineq", "fun": lambda x: v_con(x)[0], "jac": lambda x: v_con(x)[1]}]
     if constraint is not None:
@@ -707,7 +793,7 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
         node.confusion = confusion_matrices(task, graph, k, v_net_before, th, seed + 5)
     node.zone = th["starts"][th["v"] > node.v_bar]
     node.w = task.w if task.w is not None else appendix_d_w(th["v"][th["good"]] if th["good"].any() else th["v"],
-                                                              node.mu, task.mu_rho)
+                                                              node.mu, task.mu_rho, task.difference)
     node.seconds = time.perf_counter() - t0
     log(f"[{label}] done: {node.samples:,d} samples, {node.seconds:.0f} s; value regression mse {before:.3g} -> "
         f"{after:.3g}; Alg. 3: R-bar {th['R_bar']:.1f}, {th['good'].mean() * 100:.0f}% good, V-bar {node.v_bar:.1f}")
@@ -811,15 +897,20 @@ def eq3_starts(task: Task, node: Node, n: int = 8) -> np.ndarray:
     """Starting points of Eq. 3's search: mu_k and the n - 1 members of node k's sampled
     good zone closest to mu_rho, (<= n, d)."""
     zone = node.zone if node.zone is not None and len(node.zone) else np.zeros((0, len(node.mu)))
-    nearest = zone[np.argsort(np.sum((zone - task.mu_rho) ** 2, axis=1))[:n - 1]]
+    nearest = zone[np.argsort(np.sum(task.difference(zone, task.mu_rho) ** 2, axis=1))[:n - 1]]
     return np.vstack([node.mu[None], nearest])
 
 
 def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = False, max_nodes: int | None = None,
-                         log=print, mode: str | None = None, curve: "TestingCurve | None" = None) -> list[Node]:
+                         log=print, mode: str | None = None, curve: "TestingCurve | None" = None,
+                         chains: int | None = None, merge: bool = True) -> list[Node]:
     """Alg. 1 (mode "auto"), or MANUAL mode: the same loop with the nodes' rho_k, parents and
-    env options taken from task.subtasks instead of from Eq. 3. Checkpoints every finished
-    node in `out`; resumes from there if asked. `curve`: record a testing curve while training."""
+    env options taken from task.subtasks instead of from Eq. 3. With `chains`: Alg. 2
+    (Appendix A), that many chains from the roots task.chain_roots, each chain merged into a
+    node of an earlier chain when Eq. 3 proposes a rho close to that node's (merge=False:
+    the same chains unmerged, the paper's Gamma'). Alg. 1 is Alg. 2 with one chain from
+    rho_0. Checkpoints every finished node in `out`; resumes from there if asked. `curve`:
+    record a testing curve while training. `max_nodes`: per chain."""
     mode = mode or task.mode
 
     def watch():
@@ -828,8 +919,15 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
         raise RelayError(f"mode must be 'auto' or 'manual', got {mode!r}")
     if mode == "manual" and not task.subtasks:
         raise RelayError(f"task {task.name!r} lists no subtasks, so it has no MANUAL mode")
+    if chains is not None and mode == "manual":
+        raise RelayError("--chains is Alg. 2 over Eq. 3's chains; MANUAL mode lists its own subtasks")
+    if chains is not None and chains > len(task.chain_roots):
+        raise RelayError(f"task {task.name!r} lists {len(task.chain_roots)} chain root(s) (Task.chain_roots), "
+                         f"--chains {chains} asks for more")
     max_nodes = max_nodes or (len(task.subtasks) if mode == "manual" else task.max_nodes)
     graph = load_graph(task, out, seed, mode=mode) if resume and (out / "graph.json").exists() else []
+    if graph and chains is not None and json.loads((out / "graph.json").read_text()).get("merge", True) != merge:
+        raise RelayError(f"{out} was trained {'without' if merge else 'with'} merging; resume it the same way")
     if resume:
         log(f"resuming from {len(graph)} finished node(s) in {out}")
     out.mkdir(parents=True, exist_ok=True)
@@ -840,45 +938,171 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
             f"env options {st.env_kwargs}")
         train_node(task, graph, st.mu, st.sigma, st.parent, node_seed(seed, k), log, budget=st.steps,
                    env_kwargs=st.env_kwargs, on_update=watch())
-        save_graph(task, graph, out, seed, mode=mode)
 
-    if not graph:  # lines 2-8: the root from rho_0
-        if mode == "manual":
-            train_subtask(0)
-        else:
-            train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, node_seed(seed, 0), log, on_update=watch())
-            save_graph(task, graph, out, seed)
-    while True:
-        k = len(graph) - 1
-        ev = evaluate(task, graph, seed + 100_000 + k, task.eval_episodes)  # line 10
-        log(f"graph of {len(graph)} node(s): success from rho {100 * ev.success.mean():.0f}% "
-            f"(mean return {ev.returns.mean():.1f})")
-        if ev.success.mean() >= task.success_target:
-            break
-        if len(graph) >= max_nodes:
-            log(f"stopping at {'the last subtask' if mode == 'manual' else f'the maximum of {max_nodes} nodes'} "
-                f"without reaching {100 * task.success_target:.0f}% success")
-            break
-        if mode == "manual":
-            train_subtask(len(graph))
-            continue
-        # line 12: rho_{k+1} from Eq. 3, starting the search at mu_{rho_k}
-        node = graph[k]
-        mu, info = next_mu_rho(value_of_state(task, node), node.v_bar, eq3_starts(task, node), task.mu_rho, node.w,
-                               task.constraint, list(zip(task.state_low, task.state_high)))
-        log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{k + 1} = {np.round(mu, 3).tolist()}  V_{k} = {info['v']:.1f} "
-            f"(V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}")
-        # lines 11, 13-17: train pi_{k+1} on Eq. 4 under T_{k+1}, threshold, add node and edge
-        train_node(task, graph, mu, task.sigma_node, k, node_seed(seed, k + 1), log, on_update=watch())
-        save_graph(task, graph, out, seed)
+    def finished(i):  # checkpoint every finished node, with its chain
+        graph[-1].chain = i
+        save_graph(task, graph, out, seed, mode=mode, merge=merge if chains is not None else None)
+        return len(graph) - 1
+
+    roots = [(task.mu_rho0, task.sigma_rho0)] if chains is None else task.chain_roots[:chains]
+    for i, (mu0, sigma0) in enumerate(roots):  # Alg. 2 line 4 (Alg. 1: one chain from rho_0)
+        name = "graph" if chains is None else f"chain {i}"
+        chain = [j for j, n in enumerate(graph) if n.chain == i]
+        if not chain:  # Alg. 1 lines 2-8, Alg. 2 lines 5-10: the root from rho_0
+            if mode == "manual":
+                train_subtask(0)
+            else:
+                train_node(task, graph, mu0, sigma0, None, node_seed(seed, len(graph)), log,
+                           label=None if chains is None else f"chain {i} node {len(graph)}", on_update=watch())
+            chain.append(finished(i))
+        while graph[chain[-1]].edge_of is None:  # a merge ends the chain (Alg. 2 line 21)
+            k = chain[-1]
+            ev = evaluate(task, graph, seed + 100_000 + k, task.eval_episodes, among=chain)  # line 10
+            log(f"{name} of {len(chain)} node(s): success from rho {100 * ev.success.mean():.0f}% "
+                f"(mean return {ev.returns.mean():.1f})")
+            if ev.success.mean() >= task.success_target:
+                break
+            if len(chain) >= max_nodes:
+                log(f"stopping at {'the last subtask' if mode == 'manual' else f'the maximum of {max_nodes} nodes'} "
+                    f"without reaching {100 * task.success_target:.0f}% success")
+                break
+            if mode == "manual":
+                train_subtask(len(graph))
+                chain.append(finished(i))
+                continue
+            # line 12 (Alg. 2 line 14): rho_{k+1} from Eq. 3, starting the search at mu_{rho_k}
+            node = graph[k]
+            mu, info = next_mu_rho(value_of_state(task, node), node.v_bar, eq3_starts(task, node), task.mu_rho,
+                                   node.w, task.constraint, list(zip(task.state_low, task.state_high)),
+                                   task.difference)
+            log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{len(graph)} = {np.round(mu, 3).tolist()}  V_{k} = {info['v']:.1f} "
+                f"(V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}")
+            label = None if chains is None else f"chain {i} node {len(graph)}"
+            near = nearest_node(task, graph, mu, task.sigma_node, i) if chains is not None else None
+            if near is not None:
+                log(f"Alg. 2: nearest earlier-chain node {near[0]}, D_KL(rho_{near[0]} || rho_{len(graph)}) = "
+                    f"{near[1]:.3f} (epsilon {task.merge_epsilon:g}" + ("" if merge else ", merging off") + ")")
+            if merge and near is not None and near[1] < task.merge_epsilon:
+                # Alg. 2 lines 16-21: train from N~'s rho, relaying to N_k: a second edge of N~
+                j = near[0]
+                train_node(task, graph, graph[j].mu, graph[j].sigma, k, node_seed(seed, len(graph)), log,
+                           label=f"chain {i} merge edge {j}->{k}", on_update=watch())
+                graph[-1].edge_of = j
+                log(f"Alg. 2: chain {i} merged into node {j} (node {j} now hands over to {graph[j].parent} or {k})")
+            else:  # lines 11, 13-17: train pi_{k+1} on Eq. 4 under T_{k+1}, threshold, add node and edge
+                train_node(task, graph, mu, task.sigma_node, k, node_seed(seed, len(graph)), log, label=label,
+                           on_update=watch())
+            chain.append(finished(i))
     return graph
+
+
+# ---------------------------------------------------------------------------------------
+# Alg. 2 LearnMultiRelayNetworks (Appendix A): when to merge, what the chains did, the picture
+# ---------------------------------------------------------------------------------------
+def kl_gaussians(task: Task, mu0: np.ndarray, sigma0: np.ndarray, mu1: np.ndarray, sigma1: np.ndarray) -> float:
+    """D_KL(N(mu0, diag sigma0^2) || N(mu1, diag sigma1^2)), the mean difference with the
+    task's angles wrapped:
+        1/2 sum_i [ (sigma0_i / sigma1_i)^2 + (mu0_i - mu1_i)^2 / sigma1_i^2 - 1 - ln (sigma0_i / sigma1_i)^2 ].
+    With equal covariances it is half the squared Mahalanobis distance of the means, so
+    task.merge_epsilon = 0.5 merges when the means are less than one standard deviation
+    apart (measured along the line joining them): a policy trained from rho_N~ has then
+    started from the bulk of rho_{k+1} already."""
+    d = task.difference(np.asarray(mu0, float), np.asarray(mu1, float))
+    r = (np.asarray(sigma0, float) / np.asarray(sigma1, float)) ** 2
+    return 0.5 * float(np.sum(r + d ** 2 / np.asarray(sigma1, float) ** 2 - 1.0 - np.log(r)))
+
+
+def nearest_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray, chain: int):
+    """Alg. 2 line 16: among the nodes of the earlier chains (the set D; a merge edge is not a
+    node), the one whose rho is closest to N(mu, sigma^2) in KL: (index, D_KL), or None."""
+    nodes = [j for j, n in enumerate(graph) if n.chain < chain and n.edge_of is None]
+    if not nodes:
+        return None
+    kl = [kl_gaussians(task, graph[j].mu, graph[j].sigma, mu, sigma) for j in nodes]
+    return nodes[int(np.argmin(kl))], float(min(kl))
+
+
+def chain_entries(graph: list[Node], i: int) -> list[int]:
+    """The graph entries of chain i's strategy: its own nodes and edges and, if it merged into
+    node N~ of an earlier chain, the nodes below N~ (whose path to a root passes through it):
+    from rho they bring the state to N~, where chain i takes its merge edge (not N~'s own)."""
+    own = [j for j, n in enumerate(graph) if n.chain == i]
+    junctions = {graph[j].edge_of for j in own if graph[j].edge_of is not None}
+
+    def below(j):
+        p = graph[j].parent
+        return p is not None and (p in junctions or below(p))
+    return sorted(set(own) | {j for j, n in enumerate(graph) if n.chain != i and n.edge_of is None and below(j)})
+
+
+def chain_summary(task: Task, graph: list[Node], ev_seed: int, n: int | None = None) -> list[dict]:
+    """Each chain's strategy of an Alg. 2 graph (`chain_entries`) executed from rho, starting
+    at the highest V among its entries: success, mean return, samples, task.direction's
+    counts. For a merged chain this is "the second chain after the junction" (paper, Sec. 5)."""
+    rows = []
+    for i in sorted({g.chain for g in graph}):
+        among = chain_entries(graph, i)
+        ev = evaluate(task, graph, ev_seed, n, among=among)
+        own = [j for j in among if graph[j].chain == i]
+        merge = next((j for j in own if graph[j].edge_of is not None), None)
+        rows.append({"chain": i, "entries": among, "samples": int(sum(graph[j].samples for j in own)),
+                     "merged_into": None if merge is None else graph[merge].edge_of,
+                     "success_rate": float(ev.success.mean()), "mean_return": float(ev.returns.mean()),
+                     "started_at": {int(k): int(c) for k, c in zip(*np.unique([a[0] for a in ev.active],
+                                                                                return_counts=True))},
+                     "direction": None if task.direction is None else
+                     {str(d): int(c) for d, c in zip(*np.unique([task.direction(o) for o in ev.obs], return_counts=True))}})
+    return rows
+
+
+def plot_graph(task: Task, graph: list[Node], path: Path) -> bool:
+    """PNG of the graph Gamma: one column per chain, roots at the top (the dummy root N-bar
+    above them), each node labelled with its index, mu_rho and samples; each edge (node ->
+    parent) labelled with its V-bar; merge edges dashed. False if matplotlib is missing."""
+    plt = _pyplot()
+    if plt is None:
+        return False
+    depth, pos = {}, {}
+    for k, n in enumerate(graph):  # parents come before children
+        depth[k] = 0 if n.parent is None else depth[n.parent] + 1
+    for k, n in enumerate(graph):
+        if n.edge_of is None:
+            pos[k] = (3.0 * n.chain, -depth[k])
+    chains = sorted({n.chain for n in graph})
+    fig, ax = plt.subplots(figsize=(3.2 * len(chains) + 1.5, 1.6 * (max(depth.values()) + 2)))
+    top = (1.5 * (len(chains) - 1), 1.0)
+    ax.text(*top, "N-bar", ha="center", va="center", bbox={"boxstyle": "round", "fc": "w", "ec": "grey"})
+    for k, n in enumerate(graph):
+        src = pos[n.edge_of if n.edge_of is not None else k]
+        dst = top if n.parent is None else pos[n.parent]
+        colour = np.array(NODE_COLOURS[n.chain % len(NODE_COLOURS)]) / 255
+        ax.annotate("", xy=dst, xytext=src, arrowprops={"arrowstyle": "->", "color": colour, "lw": 1.5,
+                                                        "ls": "--" if n.edge_of is not None else "-",
+                                                        "shrinkA": 22, "shrinkB": 22})
+        mid = ((src[0] + dst[0]) / 2, (src[1] + dst[1]) / 2)
+        ax.text(*mid, f"edge {k}: V-bar {n.v_bar:.4g}" + (f"\n{n.samples:,d} samples" if n.edge_of is not None else ""),
+                fontsize=7, color=colour, ha="center", va="center", bbox={"fc": "w", "ec": "none", "alpha": 0.8})
+    for k, (x, y) in pos.items():
+        n = graph[k]
+        colour = np.array(NODE_COLOURS[n.chain % len(NODE_COLOURS)]) / 255
+        mu = ", ".join(f"{v:.2f}" for v in n.mu)
+        ax.text(x, y, f"node {k} (chain {n.chain})\nmu_rho [{mu}]\n{n.samples:,d} samples", fontsize=7,
+                ha="center", va="center", bbox={"boxstyle": "round", "fc": "w", "ec": colour, "lw": 2})
+    ax.set_xlim(-1.6, 3.0 * (len(chains) - 1) + 1.6)
+    ax.set_ylim(-max(depth.values()) - 0.6, 1.5)
+    ax.axis("off")
+    ax.set_title(f"{task.name}: relay graph, {len(chains)} chain(s); dashed: merge edge")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
 
 
 # ---------------------------------------------------------------------------------------
 # Checkpoints: graph.json (nodes, edges, thresholds) + node_k.pt (pi_k, V_k)
 # ---------------------------------------------------------------------------------------
 def save_graph(task: Task, graph: list[Node], out: Path, seed: int, name: str = "graph.json",
-               mode: str = "auto") -> None:
+               mode: str = "auto", merge: bool | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     nodes = []
     for k, n in enumerate(graph):
@@ -886,8 +1110,10 @@ def save_graph(task: Task, graph: list[Node], out: Path, seed: int, name: str = 
         nodes.append({"mu": n.mu.tolist(), "sigma": n.sigma.tolist(), "parent": n.parent, "v_bar": n.v_bar, "w": n.w,
                       "samples": n.samples, "seconds": n.seconds, "t0": n.t0, "file": f"node_{k}.pt",
                       "zone": None if n.zone is None else n.zone.tolist(), "env_kwargs": n.env_kwargs,
-                      "confusion": n.confusion})
+                      "confusion": n.confusion, "chain": n.chain, "edge_of": n.edge_of})
     meta = {"task": task.name, "seed": seed, "mode": mode, "state_dim": len(task.mu_rho), "nodes": nodes}
+    if merge is not None:  # Alg. 2: merged (Gamma) or not (Gamma')
+        meta["merge"] = merge
     tmp = out / (name + ".tmp")
     tmp.write_text(json.dumps(meta, indent=1))
     os.replace(tmp, out / name)  # atomic: a kill mid-write leaves the previous graph intact
@@ -917,7 +1143,8 @@ def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "grap
             node = Node(np.array(m["mu"], float), np.array(m["sigma"], float), m["parent"], None, float(m["v_bar"]),
                         m["w"], int(m["samples"]), float(m["seconds"]), bool(m.get("t0", False)),
                         None if m.get("zone") is None else np.array(m["zone"], float).reshape(-1, len(m["mu"])),
-                        dict(m.get("env_kwargs") or {}), m.get("confusion"))
+                        dict(m.get("env_kwargs") or {}), m.get("confusion"), int(m.get("chain", 0)),
+                        None if m.get("edge_of") is None else int(m["edge_of"]))
         except (KeyError, TypeError, ValueError) as e:
             raise RelayError(f"{path}: corrupt node entry ({type(e).__name__}: {e})") from None
         try:
@@ -1425,14 +1652,25 @@ def summary(task: Task, graph: list[Node], ev: Rollouts, seed: int, wall: float)
             "mean_return": float(ev.returns.mean()), "eval_episodes": len(ev.returns),
             "mean_distance": None if task.distance is None else float(np.mean([task.distance(o) for o in ev.obs])),
             "per_node": [{"node": k, "parent": n.parent, "mu_rho": np.round(n.mu, 4).tolist(), "v_bar": n.v_bar,
-                          "samples": n.samples, "seconds": round(n.seconds, 1)} for k, n in enumerate(graph)]}
+                          "samples": n.samples, "seconds": round(n.seconds, 1), "chain": n.chain,
+                          "edge_of": n.edge_of} for k, n in enumerate(graph)]}
 
 
 def print_summary(s: dict, log=print) -> None:
-    log(f"\n{'node':>4} {'parent':>6} {'mu_rho':<36} {'V-bar':>12} {'samples':>9} {'seconds':>8}")
+    chains = "chains" in s
+    log(f"\n{'node':>4} {'parent':>6} " + (f"{'chain':>5} {'edge of':>7} " if chains else "")
+        + f"{'mu_rho':<36} {'V-bar':>12} {'samples':>9} {'seconds':>8}")
     for n in s["per_node"]:
         mu = "[" + ", ".join(f"{v:.2f}" for v in n["mu_rho"]) + "]"
-        log(f"{n['node']:>4} {str(n['parent']):>6} {mu:<36} {n['v_bar']:>12.1f} {n['samples']:>9,d} {n['seconds']:>8.1f}")
+        log(f"{n['node']:>4} {str(n['parent']):>6} "
+            + (f"{n.get('chain', 0):>5} {str(n.get('edge_of') if n.get('edge_of') is not None else ''):>7} "
+               if chains else "")
+            + f"{mu:<36} {n['v_bar']:>12.1f} {n['samples']:>9,d} {n['seconds']:>8.1f}")
+    for c in s.get("chains", []):
+        log(f"chain {c['chain']}: entries {c['entries']}, {c['samples']:,d} samples"
+            + ("" if c["merged_into"] is None else f", merged into node {c['merged_into']}")
+            + f"; from rho: success {100 * c['success_rate']:.0f}%, mean return {c['mean_return']:.1f}"
+            + ("" if not c["direction"] else ", direction " + ", ".join(f"{k} {v}x" for k, v in c["direction"].items())))
     log(f"task {s['task']}, seed {s['seed']}: {s['nodes']} nodes, {s['samples']:,d} samples, {s['wall_seconds']:.0f} s; "
         f"success from rho {100 * s['success_rate']:.0f}% over {s['eval_episodes']} rollouts, "
         f"mean return {s['mean_return']:.1f}" + ("" if s.get("mean_distance") is None else
@@ -1484,14 +1722,20 @@ def main(argv=None) -> int:
                    "subtasks (default: the task's mode)")
     p.add_argument("--render", action="store_true", help="with --evaluate: write DIR/graph.gif of one episode, "
                    "coloured by the node in control")
+    p.add_argument("--chains", type=_count("--chains"), help="Alg. 2: learn this many chains from the task's "
+                   "chain roots, merging later chains into earlier ones")
+    p.add_argument("--no-merge", action="store_true", help="with --chains: never merge (the paper's Gamma')")
     args = p.parse_args(argv)
     if args.render and args.evaluate is None:
         p.error("--render needs --evaluate DIR")
+    if args.no_merge and args.chains is None:
+        p.error("--no-merge needs --chains N")
     torch.set_num_threads(1)  # small networks: 1 thread is as fast as 2 (REFERENCE.md)
     task = TASKS[args.task]()
     if args.episodes:
         task.eval_episodes = args.episodes
-    out = args.out or Path("runs") / task.name
+    out = args.out or Path("runs") / (task.name if args.chains is None else
+                                      f"{task.name}-chains{args.chains}" + ("-nomerge" if args.no_merge else ""))
     t0 = time.perf_counter()
     try:
         if args.evaluate is not None:
@@ -1499,7 +1743,12 @@ def main(argv=None) -> int:
                 raise RelayError(f"run folder {args.evaluate} does not exist")
             graph = load_graph(task, args.evaluate)
             ev = evaluate(task, graph, args.seed + 7)
-            print_summary(summary(task, graph, ev, args.seed, sum(n.seconds for n in graph)))
+            s = summary(task, graph, ev, args.seed, sum(n.seconds for n in graph))
+            if any(n.chain for n in graph):
+                s["chains"] = chain_summary(task, graph, args.seed + 7)
+            print_summary(s)
+            if "chains" in s and plot_graph(task, graph, args.evaluate / "graph.png"):
+                print(f"graph picture: {args.evaluate / 'graph.png'}")
             if plot_rollouts(ev, args.evaluate / "rollouts.png", obs_names=task.obs_names):
                 print(f"rollout plot: {args.evaluate / 'rollouts.png'}")
             if args.render:
@@ -1524,14 +1773,19 @@ def main(argv=None) -> int:
         if not args.resume and (out / "graph.json").exists():
             raise RelayError(f"{out} already holds a trained graph; pass --resume to continue it or --out to start anew")
         mode = args.mode or task.mode
-        graph = learn_relay_networks(task, out, args.seed, args.resume, args.max_nodes, mode=mode)
+        graph = learn_relay_networks(task, out, args.seed, args.resume, args.max_nodes, mode=mode,
+                                     chains=args.chains, merge=not args.no_merge)
         ev = evaluate(task, graph, args.seed + 7)
         s = summary(task, graph, ev, args.seed, time.perf_counter() - t0 if not args.resume else
                     sum(n.seconds for n in graph))
         s["method"] = mode.upper()
+        if args.chains is not None:
+            s["chains"], s["merge"] = chain_summary(task, graph, args.seed + 7), not args.no_merge
         (out / "summary.json").write_text(json.dumps(s, indent=1))
         print_summary(s)
         plotted = plot_rollouts(ev, out / "rollouts.png", obs_names=task.obs_names)
+        if args.chains is not None and plot_graph(task, graph, out / "graph.png"):
+            print(f"graph picture: {out / 'graph.png'}")
         print(f"graph and summary saved in {out}/" + (" (and rollouts.png)" if plotted else ""))
         return 0
     except RelayError as e:

@@ -1015,3 +1015,131 @@ def test_handover_targets_bootstrap_where_a_non_parent_switch_cuts_the_parent():
     assert len(X) == end > 0
     cut = task.ppo.gamma * relay.value(graph[0], obs[end:end + 1])[0]
     assert Y[-1] == pytest.approx(rew[end - 1] + cut, rel=1e-9)  # bootstrapped, not a failure's 0
+
+
+# ------------------------------------------------------------------ Alg. 2: multiple chains and merging (Appendix A)
+def test_angle_differences_wrap_so_hanging_at_pi_and_minus_pi_is_one_state():
+    task = relay.cartpole_task()
+    np.testing.assert_allclose(task.difference(np.array([0, math.pi - 0.1, 0, 0]), np.array([0, -math.pi + 0.1, 0, 0])),
+                               [0, -0.2, 0, 0], atol=1e-12)
+    t = task.difference(torch.tensor([0.0, -3.0, 1.0, 0.0], dtype=torch.float64), torch.tensor(task.mu_rho), torch)
+    assert float(t[1]) == pytest.approx(2 * math.pi - 3.0 - math.pi) and float(t[2]) == 1.0
+
+
+def test_eq3_distance_term_wraps_angles():
+    task = relay.cartpole_task()
+    V = lambda s: 0.0 * s.sum()  # noqa: E731  a flat V: Eq. 3 is the distance term alone
+    x0 = np.array([0.0, -2.5, 0.0, 0.0])  # leaning right, far below horizontal
+    wrapped, _ = relay.next_mu_rho(V, -1.0, x0, task.mu_rho, w=1.0, difference=task.difference)
+    plain, _ = relay.next_mu_rho(V, -1.0, x0, task.mu_rho, w=1.0)
+    assert wrapped[1] == pytest.approx(-math.pi, abs=1e-3)  # hanging, reached on its own side
+    assert plain[1] == pytest.approx(math.pi, abs=1e-3)  # unwrapped: dragged 2 pi round to +pi
+
+
+def test_kl_of_identical_gaussians_is_zero_and_triggers_a_merge_a_far_rho_does_not():
+    task = relay.cartpole_task()
+    mu, sigma = np.array([0.0, 2.5, 0.0, -1.0]), task.sigma_node
+    assert relay.kl_gaussians(task, mu, sigma, mu, sigma) == 0.0
+    d = np.array([0.0, 0.4, 0.0, 0.0])  # equal covariances: half the squared Mahalanobis distance
+    assert relay.kl_gaussians(task, mu, sigma, mu + d, sigma) == pytest.approx(0.5 * (0.4 / sigma[1]) ** 2)
+    graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, None, chain=0),
+             relay.Node(mu, sigma, 0, None, chain=0),
+             relay.Node(-mu, sigma, None, None, chain=1)]
+    j, kl = relay.nearest_node(task, graph, mu.copy(), sigma, chain=1)
+    assert (j, kl) == (1, 0.0) and kl < task.merge_epsilon
+    j, kl = relay.nearest_node(task, graph, np.array([0.0, -1.0, 0.0, 4.0]), sigma, chain=1)
+    assert kl > task.merge_epsilon  # far from every node of chain 0: no merge
+    assert relay.nearest_node(task, graph, mu, sigma, chain=0) is None  # a chain never merges into itself
+
+
+def merged_graph(task):
+    """Chain 0: root 0 <- node 1; chain 1: root 2 <- edge 3, a merge edge of node 1 (its rho,
+    relaying to root 2). The roots' V rises with cos(theta) and they take over above V at theta = 1."""
+    roots = [relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), t0=True, chain=c)
+             for c in (0, 1)]
+    v_bar = float(relay.value(roots[0], task.obs_of_state(np.array([[0, 1.0, 0, 0]])).astype(np.float32))[0])
+    for r in roots:
+        r.v_bar = v_bar
+    node1 = relay.Node(task.mu_rho, task.sigma_node, 0, value_agent(5, 1, feature=2, scale=100.0), chain=0)
+    edge3 = relay.Node(task.mu_rho, task.sigma_node, 2, value_agent(5, 1, feature=2, scale=-100.0), chain=1, edge_of=1)
+    return [roots[0], node1, roots[1], edge3]
+
+
+def test_a_merged_node_executes_through_either_parent():
+    task = relay.cartpole_task()
+    graph = merged_graph(task)
+    assert relay.edges_of(graph) == {1: [1, 3]}
+    starts = np.array([[0, 1.5, 0, -6.0], [0, -1.5, 0, 6.0]])  # swinging up through |theta| = 1, either side
+    ro = relay.execute(task, graph, starts, seed=0)
+    # by value: V_1 rises with sin(theta), V_3 falls with it, so each side takes its own edge
+    assert [a[0] for a in ro.active] == [1, 3]
+    assert set(ro.active[0]) == {1, 0} and set(ro.active[1]) == {3, 2}  # ... and ends at that edge's root
+    task.edge_choice = "random"
+    ro = relay.execute(task, graph, np.repeat(starts[:1], 16, 0), seed=0)
+    first = [int(a[0]) for a in ro.active]
+    assert set(first) == {1, 3}  # either edge, by chance
+    for a in ro.active:
+        assert set(a) == ({1, 0} if a[0] == 1 else {3, 2})  # each path leads to its own root
+
+
+def test_a_chain_after_the_junction_runs_the_earlier_chains_nodes_then_its_merge_edge():
+    task = relay.cartpole_task()
+    graph = merged_graph(task)
+    graph[1].v_bar = -1e9  # node 4 below the junction hands over to node 1 at once
+    graph.append(relay.Node(task.mu_rho, task.sigma_node, 1, value_agent(5, 1, feature=1), chain=0))
+    assert relay.chain_entries(graph, 0) == [0, 1, 4] and relay.chain_entries(graph, 1) == [2, 3, 4]
+    start = np.array([[0, 1.5, 0, -6.0]])  # by value node 1 would keep its own edge here
+    first = relay.execute(task, graph, start, 0, start_node=4, among=relay.chain_entries(graph, 0)).active[0]
+    second = relay.execute(task, graph, start, 0, start_node=4, among=relay.chain_entries(graph, 1)).active[0]
+    assert first[0] == 1 and set(first) == {1, 0}  # chain 0 keeps node 1's own edge to root 0
+    assert second[0] == 3 and set(second) == {3, 2}  # chain 1 takes the merge edge at the junction
+
+
+def test_save_load_keeps_chains_and_merge_edges(tmp_path):
+    task = relay.cartpole_task()
+    graph = merged_graph(task)
+    relay.save_graph(task, graph, tmp_path, seed=0, merge=True)
+    loaded = relay.load_graph(task, tmp_path, seed=0)
+    assert [(n.parent, n.chain, n.edge_of) for n in loaded] == [(None, 0, None), (0, 0, None), (None, 1, None), (2, 1, 1)]
+    starts = np.array([[0, 1.5, 0, -6.0], [0, -1.5, 0, 6.0]])
+    a, b = relay.execute(task, graph, starts, 0), relay.execute(task, loaded, starts, 0)
+    for x, y in zip(a.active, b.active):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_alg2_merges_the_second_chain_into_the_first_and_ends_it(tmp_path):
+    task = small_task(success_target=2.0, merge_epsilon=1e9)  # every proposal is "close": merge at once
+    graph = relay.learn_relay_networks(task, tmp_path / "merge", seed=0, chains=2, log=lambda *_: None)
+    # chain 0: root 0 <- node 1 (max_nodes 2); chain 1: root 2, then Eq. 3's proposal merges into node 0 or 1
+    assert [(n.chain, n.parent) for n in graph[:3]] == [(0, None), (0, 0), (1, None)]
+    assert len(graph) == 4 and graph[3].chain == 1 and graph[3].parent == 2 and graph[3].edge_of in (0, 1)
+    np.testing.assert_array_equal(graph[3].mu, graph[graph[3].edge_of].mu)  # it starts from N~'s rho
+    np.testing.assert_array_equal(graph[0].mu, task.chain_roots[0][0])
+    np.testing.assert_array_equal(graph[2].mu, task.chain_roots[1][0])
+    apart = relay.learn_relay_networks(task, tmp_path / "apart", seed=0, chains=2, merge=False, log=lambda *_: None)
+    assert [n.edge_of for n in apart] == [None] * 4 and [n.chain for n in apart] == [0, 0, 1, 1]
+    for n, m in zip(graph[:3], apart[:3]):  # the same chains up to the merge
+        assert n.v_bar == m.v_bar
+    with pytest.raises(relay.RelayError, match="without merging"):
+        relay.learn_relay_networks(task, tmp_path / "apart", seed=0, chains=2, resume=True, log=lambda *_: None)
+    with pytest.raises(relay.RelayError, match="chain root"):
+        relay.learn_relay_networks(task, tmp_path / "x", chains=3, log=lambda *_: None)
+
+
+def test_cli_chain_options_are_checked():
+    r = run_cli("cartpole", "--no-merge")
+    assert r.returncode == 2 and "--no-merge needs --chains" in r.stderr
+    r = run_cli("cartpole", "--chains", "0")
+    assert r.returncode == 2 and "--chains must be >= 1" in r.stderr
+
+
+def test_cartpole_side_is_where_the_pole_was_last_caught_from():
+    task = relay.cartpole_task()
+    def side(thetas):
+        s = np.zeros((len(thetas), 4))
+        s[:, 1] = thetas
+        return relay.cartpole_side(task.obs_of_state(s))
+    assert side([math.pi, 2.0, 0.5, 0.0, 0.0]) == "left"  # theta > 0: leaning towards -x
+    assert side([math.pi, -2.0, -0.5, 0.0]) == "right"
+    assert side([math.pi, 2.0, 0.5, 2.0, math.pi, -2.0, -0.5, 0.0]) == "right"  # over the top once, caught on the right
+    assert side([math.pi, 2.0, math.pi]) == "never up"
