@@ -249,6 +249,10 @@ def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
         trust_z=4.0, handover_regression=True,
         node_eval_episodes=16, max_nodes=5, success_target=0.8,
     )
+    lean = np.zeros(len(starts["standing"]))
+    lean[2] = 0.15  # torso pitch (theta > 0 leans back)
+    # Alg. 2 (--chains 2, the paper's hopper): the first root leans back, the second forward
+    task.chain_roots = [(starts["standing"] + lean, task.sigma_rho0), (starts["standing"] - lean, task.sigma_rho0)]
     for k, v in overrides.items():
         setattr(task, k, v)
     return task

@@ -1143,3 +1143,12 @@ def test_cartpole_side_is_where_the_pole_was_last_caught_from():
     assert side([math.pi, -2.0, -0.5, 0.0]) == "right"
     assert side([math.pi, 2.0, 0.5, 2.0, math.pi, -2.0, -0.5, 0.0]) == "right"  # over the top once, caught on the right
     assert side([math.pi, 2.0, math.pi]) == "never up"
+
+
+@pytest.mark.parametrize("name", ["hopper", "walker-push"])
+def test_robot_chain_roots_lean_back_then_forward_and_sample_valid_states(name):
+    task = relay.TASKS[name]()
+    (mu0, sigma0), (mu1, _) = task.chain_roots
+    assert mu0[2] > task.mu_rho0[2] > mu1[2]  # torso pitch: back, then forward
+    s = task.sample_states(mu0, sigma0, 16, np.random.default_rng(0))
+    assert task.constraint(s).min() > -1e-9
