@@ -122,6 +122,8 @@ class Task:
     merge_epsilon: float = 0.5  # Alg. 2 line 16: merge when D_KL(rho_N~ || rho_{k+1}) < epsilon, see `kl_gaussians`
     edge_choice: str = "value"  # Alg. 2: a merged node picks an edge by "value" (highest V) or at "random"
     direction: Callable[[np.ndarray], str] | None = None  # which way an episode (T+1, obs_dim) went, per chain
+    keep_best: bool = True  # our addition: Alg. 1 (auto mode, one chain) hands out the best graph it checked
+    graph_patience: int | None = 2  # our addition: Alg. 1 stops after this many nodes in a row left it worse than its best
 
     def sample_states(self, mu, sigma, n: int, rng: np.random.Generator) -> np.ndarray:
         """n states from N(mu, diag(sigma^2)), clipped to the state box (and made physically
@@ -302,6 +304,7 @@ class Node:
     confusion: dict | None = None  # Fig. 3c/d confusion matrices, when task.confusion_episodes > 0
     chain: int = 0  # Alg. 2: the chain i this node (or edge) was trained in
     edge_of: int | None = None  # Alg. 2 merge: this entry is a second edge of node edge_of (starts from its rho)
+    check: float | None = None  # Alg. 1 line 10: success from rho of the graph (chain) ending at this node
 
 
 def _uses_t0(node: Node) -> bool:
@@ -943,10 +946,15 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
         train_node(task, graph, st.mu, st.sigma, st.parent, node_seed(seed, k), log, budget=st.steps,
                    env_kwargs=st.env_kwargs, on_update=watch())
 
+    def save():
+        save_graph(task, graph, out, seed, mode=mode, merge=merge if chains is not None else None)
+
     def finished(i):  # checkpoint every finished node, with its chain
         graph[-1].chain = i
-        save_graph(task, graph, out, seed, mode=mode, merge=merge if chains is not None else None)
+        save()
         return len(graph) - 1
+
+    keep_best = chains is None and mode == "auto" and task.keep_best  # see best_graph_size
 
     roots = [(task.mu_rho0, task.sigma_rho0)] if chains is None else task.chain_roots[:chains]
     for i, (mu0, sigma0) in enumerate(roots):  # Alg. 2 line 4 (Alg. 1: one chain from rho_0)
@@ -962,13 +970,23 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
         while graph[chain[-1]].edge_of is None:  # a merge ends the chain (Alg. 2 line 21)
             k = chain[-1]
             ev = evaluate(task, graph, seed + 100_000 + k, task.eval_episodes, among=chain)  # line 10
+            graph[k].check = float(ev.success.mean())
+            save()
             log(f"{name} of {len(chain)} node(s): success from rho {100 * ev.success.mean():.0f}% "
                 f"(mean return {ev.returns.mean():.1f})")
+            checks = [graph[j].check for j in chain]
+            if keep_best and best_graph_size(checks) == len(chain):
+                # the best graph so far: keep it as it is now (training the next node refits V_k on its hand-overs)
+                save_graph(task, graph, out / "best", seed, mode=mode)
             if ev.success.mean() >= task.success_target:
                 break
             if len(chain) >= max_nodes:
                 log(f"stopping at {'the last subtask' if mode == 'manual' else f'the maximum of {max_nodes} nodes'} "
                     f"without reaching {100 * task.success_target:.0f}% success")
+                break
+            if keep_best and task.graph_patience and stalled(checks, task.graph_patience):
+                log(f"stopping: the last {task.graph_patience} node(s) each left the graph below its best check "
+                    f"({100 * checks[best_graph_size(checks) - 1]:.0f}% with {best_graph_size(checks)} node(s))")
                 break
             if mode == "manual":
                 train_subtask(len(graph))
@@ -997,7 +1015,34 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
                 train_node(task, graph, mu, task.sigma_node, k, node_seed(seed, len(graph)), log, label=label,
                            on_update=watch())
             chain.append(finished(i))
+    if keep_best and graph:
+        size = best_graph_size([n.check for n in graph])
+        if size < len(graph):
+            best = load_graph(task, out / "best", seed, mode=mode)
+            if len(best) != size:
+                raise RelayError(f"{out / 'best'} holds {len(best)} node(s), the checks in {out} say {size}")
+            log(f"Alg. 1 hands out its best graph: the first {size} of {len(graph)} nodes (success from rho "
+                f"{100 * graph[size - 1].check:.0f}% in its check, the whole graph {100 * graph[-1].check:.0f}%)")
+            return best
     return graph
+
+
+def best_graph_size(checks: list) -> int:
+    """Our addition to Alg. 1 (Task.keep_best): how many nodes of the chain to hand out, from
+    the line-10 checks (checks[k]: success from rho of nodes 0..k; None: not recorded): the
+    graph that succeeded most often, the smallest of equals. Alg. 1 only ever adds nodes, and
+    a weak deep node makes the graph worse than before it (execution starts at the highest
+    V, which is the deepest node's, since each level's V carries alpha times its parent's):
+    walker-push's 2-node graph succeeded 85 %, its 4-node graph 0 %."""
+    return int(np.argmax([-1.0 if c is None else c for c in checks])) + 1
+
+
+def stalled(checks: list, patience: int) -> bool:
+    """Our addition (Task.graph_patience): the last `patience` nodes each left the graph
+    strictly below the best check before them (ties, e.g. 0 % after 0 %, are not worse: a
+    stepping-stone node may not succeed from rho yet)."""
+    c = [-1.0 if x is None else x for x in checks]
+    return len(c) > patience and all(x < max(c) for x in c[-patience:])
 
 
 # ---------------------------------------------------------------------------------------
@@ -1114,7 +1159,7 @@ def save_graph(task: Task, graph: list[Node], out: Path, seed: int, name: str = 
         nodes.append({"mu": n.mu.tolist(), "sigma": n.sigma.tolist(), "parent": n.parent, "v_bar": n.v_bar, "w": n.w,
                       "samples": n.samples, "seconds": n.seconds, "t0": n.t0, "file": f"node_{k}.pt",
                       "zone": None if n.zone is None else n.zone.tolist(), "env_kwargs": n.env_kwargs,
-                      "confusion": n.confusion, "chain": n.chain, "edge_of": n.edge_of})
+                      "confusion": n.confusion, "chain": n.chain, "edge_of": n.edge_of, "check": n.check})
     meta = {"task": task.name, "seed": seed, "mode": mode, "state_dim": len(task.mu_rho), "nodes": nodes}
     if merge is not None:  # Alg. 2: merged (Gamma) or not (Gamma')
         meta["merge"] = merge
@@ -1148,7 +1193,8 @@ def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "grap
                         m["w"], int(m["samples"]), float(m["seconds"]), bool(m.get("t0", False)),
                         None if m.get("zone") is None else np.array(m["zone"], float).reshape(-1, len(m["mu"])),
                         dict(m.get("env_kwargs") or {}), m.get("confusion"), int(m.get("chain", 0)),
-                        None if m.get("edge_of") is None else int(m["edge_of"]))
+                        None if m.get("edge_of") is None else int(m["edge_of"]),
+                        None if m.get("check") is None else float(m["check"]))
         except (KeyError, TypeError, ValueError) as e:
             raise RelayError(f"{path}: corrupt node entry ({type(e).__name__}: {e})") from None
         try:
@@ -1161,6 +1207,16 @@ def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "grap
         raise RelayError(f"{path}: the saved policies observe {graph[0].agent.obs_dim} numbers, "
                          f"task {task.name!r} gives {env.observation_space.shape[0]}")
     return graph
+
+
+def handed_out(task: Task, out: Path) -> tuple[list[Node], list[Node]]:
+    """(the graph Alg. 1 handed out, all nodes it trained) of a run folder: out/best when
+    Alg. 1 kept a smaller graph than it trained (Task.keep_best), else the whole graph."""
+    trained = load_graph(task, out)
+    best = Path(out) / "best"
+    if (best / "graph.json").exists() and len(trained) > best_graph_size([n.check for n in trained]):
+        return load_graph(task, best), trained
+    return trained, trained
 
 
 # ---------------------------------------------------------------------------------------
@@ -1643,15 +1699,19 @@ def render_graph(task: Task, graph: list[Node], path: Path, seed: int, fps: int 
     return len(images)
 
 
-def summary(task: Task, graph: list[Node], ev: Rollouts, seed: int, wall: float) -> dict:
+def summary(task: Task, graph: list[Node], ev: Rollouts, seed: int, wall: float,
+            trained: list[Node] | None = None) -> dict:
     """The CLI's result table; with more than one node, node 0 alone from the same starts
-    too (what the relay adds)."""
+    too (what the relay adds). `trained`: all nodes Alg. 1 trained, when it handed out fewer
+    (Task.keep_best); samples count them all."""
     alone = None
     if len(graph) > 1:
         ro = execute(task, graph[:1], ev.starts, seed)
         alone = {"success_rate": float(ro.success.mean()), "mean_return": float(ro.returns.mean()),
                  "mean_distance": None if task.distance is None else float(np.mean([task.distance(o) for o in ro.obs]))}
-    return {"root_alone": alone, "task": task.name, "seed": seed, "nodes": len(graph), "samples": int(sum(n.samples for n in graph)),
+    trained = trained or graph
+    return {"root_alone": alone, "task": task.name, "seed": seed, "nodes": len(graph), "trained_nodes": len(trained),
+            "samples": int(sum(n.samples for n in trained)), "checks": [n.check for n in trained],
             "wall_seconds": round(wall, 1), "success_rate": float(ev.success.mean()),
             "mean_return": float(ev.returns.mean()), "eval_episodes": len(ev.returns),
             "mean_distance": None if task.distance is None else float(np.mean([task.distance(o) for o in ev.obs])),
@@ -1675,6 +1735,10 @@ def print_summary(s: dict, log=print) -> None:
             + ("" if c["merged_into"] is None else f", merged into node {c['merged_into']}")
             + f"; from rho: success {100 * c['success_rate']:.0f}%, mean return {c['mean_return']:.1f}"
             + ("" if not c["direction"] else ", direction " + ", ".join(f"{k} {v}x" for k, v in c["direction"].items())))
+    if s.get("trained_nodes", s["nodes"]) > s["nodes"]:
+        log(f"Alg. 1's checks from rho, graphs of 1..{s['trained_nodes']} nodes: "
+            + ", ".join("-" if c is None else f"{100 * c:.0f}%" for c in s["checks"])
+            + f"; it handed out the best, the first {s['nodes']} nodes (the samples count all {s['trained_nodes']})")
     log(f"task {s['task']}, seed {s['seed']}: {s['nodes']} nodes, {s['samples']:,d} samples, {s['wall_seconds']:.0f} s; "
         f"success from rho {100 * s['success_rate']:.0f}% over {s['eval_episodes']} rollouts, "
         f"mean return {s['mean_return']:.1f}" + ("" if s.get("mean_distance") is None else
@@ -1745,9 +1809,9 @@ def main(argv=None) -> int:
         if args.evaluate is not None:
             if not args.evaluate.is_dir():
                 raise RelayError(f"run folder {args.evaluate} does not exist")
-            graph = load_graph(task, args.evaluate)
+            graph, trained = handed_out(task, args.evaluate)
             ev = evaluate(task, graph, args.seed + 7)
-            s = summary(task, graph, ev, args.seed, sum(n.seconds for n in graph))
+            s = summary(task, graph, ev, args.seed, sum(n.seconds for n in trained), trained)
             if any(n.chain for n in graph):
                 s["chains"] = chain_summary(task, graph, args.seed + 7)
             print_summary(s)
@@ -1779,9 +1843,10 @@ def main(argv=None) -> int:
         mode = args.mode or task.mode
         graph = learn_relay_networks(task, out, args.seed, args.resume, args.max_nodes, mode=mode,
                                      chains=args.chains, merge=not args.no_merge)
+        trained = load_graph(task, out) if len(graph) < len(json.loads((out / "graph.json").read_text())["nodes"]) else graph
         ev = evaluate(task, graph, args.seed + 7)
         s = summary(task, graph, ev, args.seed, time.perf_counter() - t0 if not args.resume else
-                    sum(n.seconds for n in graph))
+                    sum(n.seconds for n in trained), trained)
         s["method"] = mode.upper()
         if args.chains is not None:
             s["chains"], s["merge"] = chain_summary(task, graph, args.seed + 7), not args.no_merge

@@ -43,7 +43,8 @@ def small_task(**changes) -> relay.Task:
     task = relay.cartpole_task()
     task.ppo = PPOConfig(n_envs=2, n_steps=64, epochs=2, minibatch=64, hidden=(16, 16))
     for k, v in dict(root_steps=256, node_steps=256, node_eval_every=2, node_eval_episodes=2, eval_episodes=4,
-                     threshold_samples=8, regression_episodes=2, max_nodes=2).items():
+                     threshold_samples=8, regression_episodes=2, max_nodes=2,
+                     keep_best=False).items():  # the paper's Alg. 1; keep_best has its own tests
         setattr(task, k, v)
     for k, v in changes.items():
         setattr(task, k, v)
@@ -987,6 +988,50 @@ def test_handover_regression_refits_the_parent_while_the_child_trains(tmp_path):
     assert any((a != b).any() for a, b in zip(before, graph[0].agent.v.parameters()))  # V_0 was refitted ...
     for a, b in zip(pi_before, graph[0].agent.pi.parameters()):
         torch.testing.assert_close(a, b)  # ... pi_0 was not
+
+
+def test_alg1_hands_out_the_graph_with_the_best_check_and_stops_after_nodes_that_make_it_worse():
+    assert relay.best_graph_size([0.82, 0.85, 0.0, 0.0]) == 2  # walker-push, session 2
+    assert relay.best_graph_size([0.0, 0.0, 0.98]) == 3 and relay.best_graph_size([0.0, 0.0, 0.0]) == 1
+    assert relay.best_graph_size([None, 0.5, 0.5]) == 2  # an unrecorded check loses; ties go to the smaller graph
+    assert relay.stalled([0.82, 0.85, 0.0, 0.0], 2) and not relay.stalled([0.82, 0.85, 0.0], 2)
+    assert not relay.stalled([0.0, 0.0, 0.0, 0.0], 2)  # 0 % after 0 % is not worse: a stepping stone
+    assert not relay.stalled([0.5, 0.4, 0.5], 2)
+
+
+def test_alg1_keeps_the_best_graph_as_it_was_when_checked(tmp_path):
+    # success = "stays on the track": checks between 0 and 1 even at a tiny budget; the hand-over
+    # regression refits V_k while node k+1 trains, so only a snapshot reproduces an earlier check
+    task = small_task(keep_best=True, graph_patience=None, handover_regression=True, success_target=2.0,
+                      max_nodes=3, eval_episodes=8, success=lambda obs, failed: not failed)
+    graph = relay.learn_relay_networks(task, tmp_path, seed=6, log=lambda *_: None)
+    trained = relay.load_graph(task, tmp_path, 6)
+    checks = [n.check for n in trained]
+    assert len(trained) == 3 and all(c is not None for c in checks)
+    assert len(graph) == relay.best_graph_size(checks) == 2  # this seed: checks 0 %, 100 %, 100 %
+    ev = relay.evaluate(task, graph, 6 + 100_000 + 1, task.eval_episodes)  # Alg. 1's own line-10 check
+    assert ev.success.mean() == checks[1]
+    obs = np.zeros((1, 5), np.float32)
+    assert relay.value(graph[1], obs)[0] != relay.value(trained[1], obs)[0]  # V_1 before node 2 refitted it
+    handed, all_nodes = relay.handed_out(task, tmp_path)
+    assert len(handed) == 2 and len(all_nodes) == 3
+    assert [relay.value(n, obs)[0] for n in handed] == [relay.value(n, obs)[0] for n in graph]
+    s = relay.summary(task, handed, ev, 6, 0.0, all_nodes)  # the CLI's table: 2 nodes used, 3 paid for
+    assert (s["nodes"], s["trained_nodes"], s["samples"]) == (2, 3, sum(n.samples for n in all_nodes))
+    lines = []
+    relay.print_summary(s, lines.append)
+    assert any("handed out the best, the first 2 nodes" in l for l in lines)
+
+
+def test_alg1_stops_when_the_last_nodes_made_the_graph_worse(tmp_path):
+    task = small_task(keep_best=True, graph_patience=1, handover_regression=True, success_target=2.0, max_nodes=4,
+                      eval_episodes=8, success=lambda obs, failed: not failed)
+    lines = []
+    relay.learn_relay_networks(task, tmp_path, seed=3, log=lines.append)
+    checks = [n.check for n in relay.load_graph(task, tmp_path, 3)]
+    assert len(checks) == 3  # this seed: 100 %, 100 %, 87.5 %: the third node made it worse
+    assert not any(relay.stalled(checks[:n], 1) for n in range(1, len(checks)))  # it did not stop too early
+    assert len(checks) == 4 or (relay.stalled(checks, 1) and any("below its best check" in l for l in lines))
 
 
 def test_alpha_sweep_reuses_the_comparison_and_shares_its_root(comparison):
