@@ -1120,23 +1120,25 @@ def plot_graph(task: Task, graph: list[Node], path: Path) -> bool:
     chains = sorted({n.chain for n in graph})
     fig, ax = plt.subplots(figsize=(3.2 * len(chains) + 1.5, 1.6 * (max(depth.values()) + 2)))
     top = (1.5 * (len(chains) - 1), 1.0)
-    ax.text(*top, "N-bar", ha="center", va="center", bbox={"boxstyle": "round", "fc": "w", "ec": "grey"})
-    for k, n in enumerate(graph):
-        src = pos[n.edge_of if n.edge_of is not None else k]
-        dst = top if n.parent is None else pos[n.parent]
-        colour = np.array(NODE_COLOURS[n.chain % len(NODE_COLOURS)]) / 255
-        ax.annotate("", xy=dst, xytext=src, arrowprops={"arrowstyle": "->", "color": colour, "lw": 1.5,
-                                                        "ls": "--" if n.edge_of is not None else "-",
-                                                        "shrinkA": 22, "shrinkB": 22})
-        mid = ((src[0] + dst[0]) / 2, (src[1] + dst[1]) / 2)
-        ax.text(*mid, f"edge {k}: V-bar {n.v_bar:.4g}" + (f"\n{n.samples:,d} samples" if n.edge_of is not None else ""),
-                fontsize=7, color=colour, ha="center", va="center", bbox={"fc": "w", "ec": "none", "alpha": 0.8})
+    box = {"N-bar": ax.text(*top, "N-bar", ha="center", va="center",
+                            bbox={"boxstyle": "round", "fc": "w", "ec": "grey"})}
     for k, (x, y) in pos.items():
         n = graph[k]
         colour = np.array(NODE_COLOURS[n.chain % len(NODE_COLOURS)]) / 255
         mu = ", ".join(f"{v:.2f}" for v in n.mu)
-        ax.text(x, y, f"node {k} (chain {n.chain})\nmu_rho [{mu}]\n{n.samples:,d} samples", fontsize=7,
-                ha="center", va="center", bbox={"boxstyle": "round", "fc": "w", "ec": colour, "lw": 2})
+        box[k] = ax.text(x, y, f"node {k} (chain {n.chain})\nmu_rho [{mu}]\n{n.samples:,d} samples", fontsize=7,
+                         ha="center", va="center", bbox={"boxstyle": "round", "fc": "w", "ec": colour, "lw": 2})
+    for k, n in enumerate(graph):
+        a, b = n.edge_of if n.edge_of is not None else k, "N-bar" if n.parent is None else n.parent
+        src, dst = pos[a], top if n.parent is None else pos[n.parent]
+        colour = np.array(NODE_COLOURS[n.chain % len(NODE_COLOURS)]) / 255
+        ax.annotate("", xy=dst, xytext=src, arrowprops={"arrowstyle": "-|>", "color": colour, "lw": 1.5,
+                                                        "ls": "--" if n.edge_of is not None else "-",
+                                                        "patchA": box[a].get_bbox_patch(),
+                                                        "patchB": box[b].get_bbox_patch()})
+        mid = ((src[0] + dst[0]) / 2, (src[1] + dst[1]) / 2)
+        ax.text(*mid, f"edge {k}: V-bar {n.v_bar:.4g}" + (f"\n{n.samples:,d} samples" if n.edge_of is not None else ""),
+                fontsize=7, color=colour, ha="center", va="center", bbox={"fc": "w", "ec": "none", "alpha": 0.8})
     ax.set_xlim(-1.6, 3.0 * (len(chains) - 1) + 1.6)
     ax.set_ylim(-max(depth.values()) - 0.6, 1.5)
     ax.axis("off")
@@ -1699,11 +1701,12 @@ def render_graph(task: Task, graph: list[Node], path: Path, seed: int, fps: int 
     return len(images)
 
 
-def summary(task: Task, graph: list[Node], ev: Rollouts, seed: int, wall: float,
+def summary(task: Task, graph: list[Node], ev: Rollouts, seed: int, wall: float | None,
             trained: list[Node] | None = None) -> dict:
     """The CLI's result table; with more than one node, node 0 alone from the same starts
     too (what the relay adds). `trained`: all nodes Alg. 1 trained, when it handed out fewer
-    (Task.keep_best); samples count them all."""
+    (Task.keep_best); samples count them all. `wall`: seconds of this command (None when it
+    did not train everything itself: evaluate, resume; the nodes' own seconds are reported)."""
     alone = None
     if len(graph) > 1:
         ro = execute(task, graph[:1], ev.starts, seed)
@@ -1712,7 +1715,8 @@ def summary(task: Task, graph: list[Node], ev: Rollouts, seed: int, wall: float,
     trained = trained or graph
     return {"root_alone": alone, "task": task.name, "seed": seed, "nodes": len(graph), "trained_nodes": len(trained),
             "samples": int(sum(n.samples for n in trained)), "checks": [n.check for n in trained],
-            "wall_seconds": round(wall, 1), "success_rate": float(ev.success.mean()),
+            "wall_seconds": None if wall is None else round(wall, 1),
+            "node_seconds": round(sum(n.seconds for n in trained), 1), "success_rate": float(ev.success.mean()),
             "mean_return": float(ev.returns.mean()), "eval_episodes": len(ev.returns),
             "mean_distance": None if task.distance is None else float(np.mean([task.distance(o) for o in ev.obs])),
             "per_node": [{"node": k, "parent": n.parent, "mu_rho": np.round(n.mu, 4).tolist(), "v_bar": n.v_bar,
@@ -1739,8 +1743,10 @@ def print_summary(s: dict, log=print) -> None:
         log(f"Alg. 1's checks from rho, graphs of 1..{s['trained_nodes']} nodes: "
             + ", ".join("-" if c is None else f"{100 * c:.0f}%" for c in s["checks"])
             + f"; it handed out the best, the first {s['nodes']} nodes (the samples count all {s['trained_nodes']})")
-    log(f"task {s['task']}, seed {s['seed']}: {s['nodes']} nodes, {s['samples']:,d} samples, {s['wall_seconds']:.0f} s; "
-        f"success from rho {100 * s['success_rate']:.0f}% over {s['eval_episodes']} rollouts, "
+    log(f"task {s['task']}, seed {s['seed']}: {s['nodes']} nodes, {s['samples']:,d} samples, "
+        + (f"{s['wall_seconds']:.0f} s; " if s.get("wall_seconds") is not None else
+           f"{s['node_seconds']:.0f} s of node training; ")
+        + f"success from rho {100 * s['success_rate']:.0f}% over {s['eval_episodes']} rollouts, "
         f"mean return {s['mean_return']:.1f}" + ("" if s.get("mean_distance") is None else
                                                   f", mean forward distance {s['mean_distance']:.2f} m"))
     a = s.get("root_alone")
@@ -1811,7 +1817,7 @@ def main(argv=None) -> int:
                 raise RelayError(f"run folder {args.evaluate} does not exist")
             graph, trained = handed_out(task, args.evaluate)
             ev = evaluate(task, graph, args.seed + 7)
-            s = summary(task, graph, ev, args.seed, sum(n.seconds for n in trained), trained)
+            s = summary(task, graph, ev, args.seed, None, trained)
             if any(n.chain for n in graph):
                 s["chains"] = chain_summary(task, graph, args.seed + 7)
             print_summary(s)
@@ -1845,8 +1851,7 @@ def main(argv=None) -> int:
                                      chains=args.chains, merge=not args.no_merge)
         trained = load_graph(task, out) if len(graph) < len(json.loads((out / "graph.json").read_text())["nodes"]) else graph
         ev = evaluate(task, graph, args.seed + 7)
-        s = summary(task, graph, ev, args.seed, time.perf_counter() - t0 if not args.resume else
-                    sum(n.seconds for n in trained), trained)
+        s = summary(task, graph, ev, args.seed, None if args.resume else time.perf_counter() - t0, trained)
         s["method"] = mode.upper()
         if args.chains is not None:
             s["chains"], s["merge"] = chain_summary(task, graph, args.seed + 7), not args.no_merge
