@@ -319,15 +319,16 @@ class PlanarRobot(PygameView, gym.Env):
                 c.error_bias = 1e-30  # correct joint drift fully each step (default ~1 %)
             self.space.add(pivot, limit)
             self.joints.append(pivot)
+        self.hinges = [(l.parent, j) for j, l in enumerate(self.links) if j]  # (parent, child) body indices
 
     @property
     def state(self) -> np.ndarray:
         torso = self.bodies[0]
-        q = [self.bodies[j].angle - self.bodies[l.parent].angle for j, l in enumerate(self.links) if j]
-        qd = [self.bodies[j].angular_velocity - self.bodies[l.parent].angular_velocity
-              for j, l in enumerate(self.links) if j]
-        return np.array([torso.position.x, torso.position.y, torso.angle, *q,
-                         torso.velocity.x, torso.velocity.y, torso.angular_velocity, *qd])
+        angle, omega = [b.angle for b in self.bodies], [b.angular_velocity for b in self.bodies]
+        q = [angle[c] - angle[p] for p, c in self.hinges]
+        qd = [omega[c] - omega[p] for p, c in self.hinges]
+        (x, y), (vx, vy) = torso.position, torso.velocity
+        return np.array([x, y, angle[0], *q, vx, vy, omega[0], *qd])
 
     @classmethod
     def _poses(cls, state, xp=np):
@@ -426,21 +427,26 @@ class PlanarRobot(PygameView, gym.Env):
 
     def step(self, action):
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.n_joints), -1.0, 1.0)
-        x_before = self.bodies[0].position.x
+        bodies, d = self.bodies, self.joint_damping
+        x_before = bodies[0].position.x
         h = self.dt / self.substeps
-        pairs = [(self.bodies[l.parent], self.bodies[j]) for j, l in enumerate(self.links) if j]
+        tau_a = (self.gears * a).tolist()  # motor torques; plain floats: pymunk's attributes are slow to touch
         for _ in range(self.substeps):  # pymunk zeroes torques after every step: set them each time
-            for (parent, child), tau_a in zip(pairs, self.gears * a):
-                tau = tau_a - self.joint_damping * (child.angular_velocity - parent.angular_velocity)
-                child.torque += tau  # +tau on the child, -tau on the parent
-                parent.torque -= tau
+            omega = [b.angular_velocity for b in bodies]
+            torque = [0.0] * len(bodies)
+            for (p, c), ta in zip(self.hinges, tau_a):
+                tau = ta - d * (omega[c] - omega[p])  # motor minus joint damping
+                torque[c] += tau  # +tau on the child, -tau on the parent
+                torque[p] -= tau
+            for b, t in zip(bodies, torque):
+                b.torque = t
             self.space.step(h)
         s = self.state
         theta = s[2]
         x_dot = (s[0] - x_before) / self.dt
         reward = x_dot - 1e-3 * float(a @ a) + 1.0 / (1.0 + abs(theta)) + self.alive_bonus
-        broken = not np.all(np.isfinite(s)) or np.abs(s).max() > 1e3  # always-on failure
-        terminated = broken or (self.root_termination and self.root_failed(s[None])[0])
+        broken = not np.abs(s).max() <= 1e3  # always-on failure (NaN compares False too)
+        terminated = broken or (self.root_termination and self.root_failed(s))
         if broken:
             s = np.nan_to_num(s, nan=0.0, posinf=1e3, neginf=-1e3)
         if self.render_mode == "human":
@@ -449,8 +455,8 @@ class PlanarRobot(PygameView, gym.Env):
 
     @classmethod
     def root_failed(cls, state) -> np.ndarray:
-        """The paper's root-node termination on states (B, d): torso height or tilt out of bounds."""
-        y, th = state[:, 1], state[:, 2]
+        """The paper's root-node termination on states (..., d): torso height or tilt out of bounds."""
+        y, th = state[..., 1], state[..., 2]
         return (y <= cls.root_height[0]) | (y >= cls.root_height[1]) | (np.abs(th) >= cls.root_angle)
 
     _supine_cache: dict = {}
