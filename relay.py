@@ -109,7 +109,7 @@ class Task:
     obs_names: list[str] | None = None  # axis labels of the rollout plot
     valid_state: Callable[[np.ndarray], np.ndarray] | None = None  # projects sampled starts onto C(s) >= 0
     min_steps: int = 0  # no early stop of a node before this many samples
-    patience: int | None = None  # also stop a node after this many checks without a better chain success
+    patience: int | None = None  # also stop a node after this many checks without a better chain success (from min_steps on)
     confusion_episodes: int = 0  # > 0: record Fig. 3c/d confusion matrices for every node (extra rollouts)
     trust_z: float | None = None  # a zone holds only states within this many std of its node's training data
     handover_regression: bool = False  # our addition: refit V_parent on the child's hand-over states at every check
@@ -742,7 +742,7 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
     budget = budget or (task.root_steps if parent is None else task.node_steps)
     label = label or f"node {k}"
     streak = [0]
-    best = {"rate": -1.0, "update": 0, "state": None, "last": -1.0}  # the best evaluated policy so far
+    best = {"rate": -1.0, "update": 0, "state": None, "last": -1.0, "from": 0}  # the best evaluated policy so far
     eval_rng = np.random.default_rng(seed + 1)
 
     ended_by = "hand-over" if parent is not None else "T0-end" if node.t0 else ""
@@ -771,7 +771,10 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
         best["last"] = rate
         if rate > best["rate"]:
             best.update(rate=rate, update=info["update"], state=copy.deepcopy(agent.state_dict()))
-        stalled = task.patience is not None and info["update"] - best["update"] >= task.patience * task.node_eval_every
+        if info["samples"] < task.min_steps:  # patience counts from min_steps on: one lucky early check
+            best["from"] = info["update"]     # (4 of 16) must not end a node whose success is sparse
+        stalled = (task.patience is not None and
+                   info["update"] - max(best["update"], best["from"]) >= task.patience * task.node_eval_every)
         if early_stop and stalled:
             log(f"[{label}] no better chain success for {task.patience} checks: stopping")
         return early_stop and (streak[0] >= 2 and info["samples"] >= task.min_steps or stalled)

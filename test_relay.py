@@ -962,6 +962,13 @@ def test_a_node_without_progress_stops_after_patience_checks():
     assert any("no better chain success for 2 checks" in l for l in lines)
 
 
+def test_patience_counts_from_min_steps_on():
+    task = small_task(success=lambda obs, failed: False, node_eval_every=1, root_steps=128 * 10, patience=2,
+                      min_steps=128 * 4)
+    node = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
+    assert node.samples == 128 * 5  # the last check before min_steps is update 3; then 2 checks without a better one
+
+
 def test_handover_regression_targets_are_the_parents_return_after_the_handover():
     task = relay.cartpole_task()
     graph = two_node_graph(task, 0.0)
