@@ -1104,6 +1104,23 @@ def test_kl_of_identical_gaussians_is_zero_and_triggers_a_merge_a_far_rho_does_n
     assert relay.nearest_node(task, graph, mu, sigma, chain=0) is None  # a chain never merges into itself
 
 
+def test_kl_is_finite_on_robot_states_whose_x_entry_has_no_spread():
+    # the robots' rho_k fix x (std 0); found by `hopper --chains 2`, where every D_KL was NaN and
+    # nothing could merge
+    task = relay.TASKS["hopper"]()
+    mu, sigma = task.mu_rho0, task.sigma_node
+    assert sigma[0] == 0.0
+    assert relay.kl_gaussians(task, mu, sigma, mu, sigma) == 0.0
+    d = np.zeros_like(mu)
+    d[2] = 0.1  # torso pitch, std 0.2: 1/2 (0.1 / 0.2)^2
+    assert relay.kl_gaussians(task, mu, sigma, mu + d, sigma) == pytest.approx(0.125)
+    moved = mu.copy()
+    moved[0] = 1.0  # a different fixed x: no overlap
+    assert relay.kl_gaussians(task, mu, sigma, moved, sigma) == math.inf
+    graph = [relay.Node(mu, sigma, None, None, chain=0)]
+    assert relay.nearest_node(task, graph, mu + d, sigma, chain=1) == (0, pytest.approx(0.125))
+
+
 def merged_graph(task):
     """Chain 0: root 0 <- node 1; chain 1: root 2 <- edge 3, a merge edge of node 1 (its rho,
     relaying to root 2). The roots' V rises with cos(theta) and they take over above V at theta = 1."""
