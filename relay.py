@@ -1061,9 +1061,11 @@ def kl_gaussians(task: Task, mu0: np.ndarray, sigma0: np.ndarray, mu1: np.ndarra
     started from the bulk of rho_{k+1} already."""
     d = task.difference(np.asarray(mu0, float), np.asarray(mu1, float))
     s0, s1 = np.asarray(sigma0, float), np.asarray(sigma1, float)
-    fixed = (s0 == 0) & (s1 == 0)  # an entry that is not random in either (the robots' x): nothing if equal
-    if np.any(fixed & (d != 0)) or np.any((s0 == 0) != (s1 == 0)):
-        return math.inf  # a point mass against another point, or against a spread: no overlap
+    # entries with no spread in either are left out (the robots' x, which nothing depends on, and
+    # y, which valid_state sets from the pose); with the formula they would give 0/0
+    fixed = (s0 == 0) & (s1 == 0)
+    if np.any((s0 == 0) != (s1 == 0)):
+        return math.inf  # a point mass against a spread
     d, r = d[~fixed], (s0[~fixed] / s1[~fixed]) ** 2
     return 0.5 * float(np.sum(r + d ** 2 / s1[~fixed] ** 2 - 1.0 - np.log(r)))
 

@@ -1105,7 +1105,7 @@ def test_kl_of_identical_gaussians_is_zero_and_triggers_a_merge_a_far_rho_does_n
 
 
 def test_kl_is_finite_on_robot_states_whose_x_entry_has_no_spread():
-    # the robots' rho_k fix x (std 0); found by `hopper --chains 2`, where every D_KL was NaN and
+    # the robots' rho_k fix x and y (std 0); found by `hopper --chains 2`, where every D_KL was NaN and
     # nothing could merge
     task = relay.TASKS["hopper"]()
     mu, sigma = task.mu_rho0, task.sigma_node
@@ -1114,9 +1114,10 @@ def test_kl_is_finite_on_robot_states_whose_x_entry_has_no_spread():
     d = np.zeros_like(mu)
     d[2] = 0.1  # torso pitch, std 0.2: 1/2 (0.1 / 0.2)^2
     assert relay.kl_gaussians(task, mu, sigma, mu + d, sigma) == pytest.approx(0.125)
-    moved = mu.copy()
-    moved[0] = 1.0  # a different fixed x: no overlap
-    assert relay.kl_gaussians(task, mu, sigma, moved, sigma) == math.inf
+    moved = mu + d
+    moved[:2] = [5.0, 0.3]  # x and y have no spread (valid_state sets y): left out
+    assert relay.kl_gaussians(task, mu, sigma, moved, sigma) == pytest.approx(0.125)
+    assert relay.kl_gaussians(task, mu, sigma, mu, np.where(sigma == 0, 0.1, sigma)) == math.inf
     graph = [relay.Node(mu, sigma, None, None, chain=0)]
     assert relay.nearest_node(task, graph, mu + d, sigma, chain=1) == (0, pytest.approx(0.125))
 
