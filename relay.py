@@ -1134,7 +1134,7 @@ def plot_graph(task: Task, graph: list[Node], path: Path) -> bool:
     for k, (x, y) in pos.items():
         n = graph[k]
         colour = np.array(NODE_COLOURS[n.chain % len(NODE_COLOURS)]) / 255
-        mu = ", ".join(f"{v:.2f}" for v in n.mu)
+        mu = ",\n".join(", ".join(f"{v:.2f}" for v in n.mu[i:i + 6]) for i in range(0, len(n.mu), 6))  # 6 a line
         box[k] = ax.text(x, y, f"node {k} (chain {n.chain})\nmu_rho [{mu}]\n{n.samples:,d} samples", fontsize=7,
                          ha="center", va="center", bbox={"boxstyle": "round", "fc": "w", "ec": colour, "lw": 2})
     for k, n in enumerate(graph):
