@@ -1856,9 +1856,9 @@ def main(argv=None) -> int:
         if not args.resume and (out / "graph.json").exists():
             raise RelayError(f"{out} already holds a trained graph; pass --resume to continue it or --out to start anew")
         mode = args.mode or task.mode
-        graph = learn_relay_networks(task, out, args.seed, args.resume, args.max_nodes, mode=mode,
-                                     chains=args.chains, merge=not args.no_merge)
-        trained = load_graph(task, out) if len(graph) < len(json.loads((out / "graph.json").read_text())["nodes"]) else graph
+        learn_relay_networks(task, out, args.seed, args.resume, args.max_nodes, mode=mode,
+                             chains=args.chains, merge=not args.no_merge)
+        graph, trained = handed_out(task, out)  # what --evaluate will load, too
         ev = evaluate(task, graph, args.seed + 7)
         s = summary(task, graph, ev, args.seed, None if args.resume else time.perf_counter() - t0, trained)
         s["method"] = mode.upper()
