@@ -99,6 +99,7 @@ class Task:
     root_steps: int = 200_000  # PPO budget of the root (an upper bound: see node_success)
     node_steps: int = 300_000  # PPO budget of every later node
     node_success: float = 0.9  # a node is done when its chain succeeds this often from rho_k, twice in a row
+    root_success: float | None = None  # our addition: the root's bar instead (None: node_success); every chain ends in it
     node_eval_every: int = 5  # PPO updates between those checks
     node_eval_episodes: int = 32
     success_target: float = 0.95  # Alg. 1 line 10: "the graph succeeds from rho"
@@ -279,8 +280,12 @@ def humanoid_task(assist: float = 2000.0) -> Task:
 TASKS: dict[str, Callable[[], Task]] = {
     "cartpole": cartpole_task,
     "hopper": lambda: robot_task("hopper", "RelayHopper-v0", envs.Hopper, "supine"),
-    "walker-push": lambda: robot_task("walker-push", "RelayWalker2D-v0", envs.Walker2D, "pushed", success_target=0.9),
-    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7),
+    # the walkers' root gets a longer budget and a higher bar: with 600k and 80 % it walked from
+    # rho_0 in 81 % of its last check and about half of every child's hand-overs then fell
+    "walker-push": lambda: robot_task("walker-push", "RelayWalker2D-v0", envs.Walker2D, "pushed", success_target=0.9,
+                                      root_steps=2_000_000, root_success=0.95),
+    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7,
+                                 root_steps=2_000_000, root_success=0.95),
     "humanoid": humanoid_task,
 }
 
@@ -762,7 +767,8 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
         starts = task.sample_states(node.mu, node.sigma, task.node_eval_episodes, eval_rng)
         ro = execute(task, graph, starts, seed + 2, start_node=k, env_kwargs=env_kwargs)  # in its own physics
         rate = ro.success.mean()
-        streak[0] = streak[0] + 1 if rate >= task.node_success else 0
+        bar = task.root_success if parent is None and task.root_success is not None else task.node_success
+        streak[0] = streak[0] + 1 if rate >= bar else 0
         log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%" + _handover_calibration(task, graph, k, ro))
         if handover_data is not None:  # our addition (task.handover_regression): V_parent learns what it gets there
             handover_data.append(handover_targets(task, graph, k, ro))

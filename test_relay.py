@@ -962,6 +962,24 @@ def test_a_node_without_progress_stops_after_patience_checks():
     assert any("no better chain success for 2 checks" in l for l in lines)
 
 
+def test_the_root_is_done_at_its_own_bar():
+    def half():  # one of each check's 2 episodes succeeds: 50 % at every check
+        calls = {"n": 0}
+
+        def success(obs, failed):
+            calls["n"] += 1
+            return calls["n"] % 2 == 1
+        return success
+    samples = {}
+    for root_success in (None, 0.95):
+        task = small_task(success=half(), node_eval_every=1, root_steps=128 * 6, node_success=0.5,
+                          root_success=root_success)
+        samples[root_success] = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0,
+                                                 log=lambda *_: None).samples
+    assert samples[None] == 128 * 2  # node_success: done after two checks at 50 %
+    assert samples[0.95] == 128 * 6  # the root's own bar is never met: its whole budget
+
+
 def test_patience_counts_from_min_steps_on():
     task = small_task(success=lambda obs, failed: False, node_eval_every=1, root_steps=128 * 10, patience=2,
                       min_steps=128 * 4)
