@@ -100,6 +100,7 @@ class Task:
     node_steps: int = 300_000  # PPO budget of every later node
     node_success: float = 0.9  # a node is done when its chain succeeds this often from rho_k, twice in a row
     root_success: float | None = None  # our addition: the root's bar instead (None: node_success); every chain ends in it
+    root_patience: bool = True  # False: `patience` does not stop the root (it trains to root_success or root_steps)
     node_eval_every: int = 5  # PPO updates between those checks
     node_eval_episodes: int = 32
     success_target: float = 0.95  # Alg. 1 line 10: "the graph succeeds from rho"
@@ -280,12 +281,13 @@ def humanoid_task(assist: float = 2000.0) -> Task:
 TASKS: dict[str, Callable[[], Task]] = {
     "cartpole": cartpole_task,
     "hopper": lambda: robot_task("hopper", "RelayHopper-v0", envs.Hopper, "supine"),
-    # the walkers' root gets a longer budget and a higher bar: with 600k and 80 % it walked from
-    # rho_0 in 81 % of its last check and about half of every child's hand-overs then fell
+    # the walkers' root gets a longer budget and a higher bar, without patience: with 600k and
+    # 80 % it walked from rho_0 in 81 % of its last check and about half of every child's
+    # hand-overs then fell
     "walker-push": lambda: robot_task("walker-push", "RelayWalker2D-v0", envs.Walker2D, "pushed", success_target=0.9,
-                                      root_steps=2_000_000, root_success=0.95),
+                                      root_steps=2_000_000, root_success=0.95, root_patience=False),
     "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7,
-                                 root_steps=2_000_000, root_success=0.95),
+                                 root_steps=2_000_000, root_success=0.95, root_patience=False),
     "humanoid": humanoid_task,
 }
 
@@ -779,7 +781,7 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
             best.update(rate=rate, update=info["update"], state=copy.deepcopy(agent.state_dict()))
         if info["samples"] < task.min_steps:  # patience counts from min_steps on: one lucky early check
             best["from"] = info["update"]     # (4 of 16) must not end a node whose success is sparse
-        stalled = (task.patience is not None and
+        stalled = (task.patience is not None and (parent is not None or task.root_patience) and
                    info["update"] - max(best["update"], best["from"]) >= task.patience * task.node_eval_every)
         if early_stop and stalled:
             log(f"[{label}] no better chain success for {task.patience} checks: stopping")

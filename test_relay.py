@@ -960,6 +960,9 @@ def test_a_node_without_progress_stops_after_patience_checks():
     node = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lines.append)
     assert node.samples == 128 * 3  # best at the first check, then 2 checks without a better one
     assert any("no better chain success for 2 checks" in l for l in lines)
+    task.root_patience = False  # the root then trains to its bar or its whole budget
+    node = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
+    assert node.samples == 128 * 10
 
 
 def test_the_root_is_done_at_its_own_bar():
