@@ -119,6 +119,7 @@ class Task:
     subtasks: list[Subtask] | None = None  # MANUAL mode: the nodes, in training order
     mode: str = "auto"  # "auto": Alg. 1 with Eq. 3; "manual": train `subtasks`
     switching: str = "parent"  # execution: "parent" (to the parent only), "any" (also non-parent), "max" (NR)
+    start_rule: str = "value"  # execution's first node: "value" (paper) or "zone" (ours), see `start_nodes`
     angles: tuple = ()  # state entries that are angles: differences wrapped to [-pi, pi) (Eq. 3, Alg. 2's KL)
     chain_roots: list = field(default_factory=list)  # Alg. 2: (mu, sigma) of each chain's rho_0, in order
     merge_epsilon: float = 0.5  # Alg. 2 line 16: merge when D_KL(rho_N~ || rho_{k+1}) < epsilon, see `kl_gaussians`
@@ -371,7 +372,7 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, star
     """Roll out from `starts` (B, d).
 
     single_node=False: execute the graph (section "Applying Relay Networks"): begin at
-    `start_node` or, if None, the node with the highest V; whenever the parent's V exceeds
+    `start_node` or, if None, where `start_nodes` says (the highest V); whenever the parent's V exceeds
     its V-bar, hand over to the parent (repeatedly, in the same step); the root runs to the
     end; only T ends an episode.
     single_node=True: run node `start_node` alone under its own T_k (Alg. 1 line 11): a
@@ -400,9 +401,7 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, star
         allowed[:] = False
         allowed[list(among)] = True
     if start_node is None:
-        first = np.flatnonzero(allowed)
-        active = first[np.argmax(np.stack([value(graph[k], obs) for k in first]), axis=0)]
-        active = _choose_edge(task, graph, active, obs, np.ones(B, bool), rng, allowed)
+        active = _choose_edge(task, graph, start_nodes(task, graph, obs, allowed), obs, np.ones(B, bool), rng, allowed)
     else:
         active = np.full(B, start_node)
     if not single_node:
@@ -454,6 +453,35 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, star
     return Rollouts(ret, disc, failed, handed, success, np.array([len(r) for r in rew_hist]),
                     np.array([h[0] for h in obs_arr]), obs_arr, [np.array(a) for a in act_hist],
                     [np.array(r) for r in rew_hist], frames, np.asarray(starts))
+
+
+def depth(graph: list[Node], k: int) -> int:
+    """Hand-overs from node k to its root (0 for a root)."""
+    n = 0
+    while graph[k].parent is not None:
+        k, n = graph[k].parent, n + 1
+    return n
+
+
+def start_nodes(task: Task, graph: list[Node], obs: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    """Execution's first node for each observation (B, obs_dim), among the `allowed` entries.
+
+    task.start_rule "value" (the paper, "Applying Relay Networks"): the node whose V(s) is
+    highest. "zone" (our addition, for Alg. 2's graphs): of the nodes whose good zone holds
+    s, the one fewest hand-overs from its root, the highest V among equals; the highest V
+    where no zone holds s. Each level's V carries alpha times its parent's, so the values of
+    chains of different depth are not comparable (on the hopper with two chains the deep,
+    failing chain always had the highest V). Within one chain the two rules differ only where
+    an ancestor's zone holds s but the zone in between does not.
+    """
+    first = np.flatnonzero(allowed)
+    zone, v = (np.stack(z) for z in zip(*(in_zone(task, graph[k], obs) for k in first)))  # (K, B)
+    if task.start_rule == "value":
+        return first[np.argmax(v, axis=0)]
+    if task.start_rule != "zone":
+        raise RelayError(f"task.start_rule must be 'value' or 'zone', got {task.start_rule!r}")
+    rank = np.where(zone, np.array([depth(graph, k) for k in first])[:, None], len(graph))  # outside: last
+    return first[np.argmax(np.where(rank == rank.min(0), v, -np.inf), axis=0)]
 
 
 def edges_of(graph: list[Node]) -> dict[int, list[int]]:
@@ -1816,6 +1844,8 @@ def main(argv=None) -> int:
     p.add_argument("--chains", type=_count("--chains"), help="Alg. 2: learn this many chains from the task's "
                    "chain roots, merging later chains into earlier ones")
     p.add_argument("--no-merge", action="store_true", help="with --chains: never merge (the paper's Gamma')")
+    p.add_argument("--start-rule", choices=["value", "zone"], help="execution's first node: value (the paper: "
+                   "highest V) or zone (ours: the shallowest node whose good zone holds the state); default: the task's")
     args = p.parse_args(argv)
     if args.render and args.evaluate is None:
         p.error("--render needs --evaluate DIR")
@@ -1825,6 +1855,8 @@ def main(argv=None) -> int:
     task = TASKS[args.task]()
     if args.episodes:
         task.eval_episodes = args.episodes
+    if args.start_rule:
+        task.start_rule = args.start_rule
     out = args.out or Path("runs") / (task.name if args.chains is None else
                                       f"{task.name}-chains{args.chains}" + ("-nomerge" if args.no_merge else ""))
     t0 = time.perf_counter()

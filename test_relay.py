@@ -1173,6 +1173,29 @@ def test_a_merged_node_executes_through_either_parent():
         assert set(a) == ({1, 0} if a[0] == 1 else {3, 2})  # each path leads to its own root
 
 
+def test_the_zone_start_rule_begins_at_the_shallowest_node_whose_zone_holds_the_state():
+    task = relay.cartpole_task()
+    root = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), t0=True)
+    root.v_bar = float(relay.value(root, task.obs_of_state(np.array([[0, 1.0, 0, 0]])).astype(np.float32))[0])
+    gap = relay.Node(task.mu_rho, task.sigma_node, 0, value_agent(5, 1, feature=1, scale=200.0), v_bar=1e9)  # no zone
+    deep = relay.Node(task.mu_rho, task.sigma_node, 1, value_agent(5, 1, feature=1, scale=300.0), v_bar=-1e9)
+    graph = [root, gap, deep]  # V_2 > V_1 > V_0 where cos(theta) > 0 (each scales it more)
+    assert [relay.depth(graph, k) for k in range(3)] == [0, 1, 2]
+    starts = np.array([[0, 0.5, 0, 0], [0, 1.5, 0, 0]])  # inside the root's zone; outside it (cos > 0 still)
+    obs = task.obs_of_state(starts).astype(np.float32)
+    allowed = np.ones(3, bool)
+    assert relay.start_nodes(task, graph, obs, allowed).tolist() == [2, 2]  # the paper: the highest V
+    task.start_rule = "zone"
+    assert relay.start_nodes(task, graph, obs, allowed).tolist() == [0, 2]
+    ro = relay.execute(task, graph, starts, seed=0)
+    assert ro.active[0][0] == 0 and np.all(ro.active[1][:2] == 2)  # node 1's zone holds neither: no hand-over
+    deep.v_bar = 1e9  # no zone holds the second start: the highest V
+    assert relay.start_nodes(task, graph, obs, allowed).tolist() == [0, 2]
+    task.start_rule = "lowest"
+    with pytest.raises(relay.RelayError, match="start_rule"):
+        relay.start_nodes(task, graph, obs, allowed)
+
+
 def test_a_chain_after_the_junction_runs_the_earlier_chains_nodes_then_its_merge_edge():
     task = relay.cartpole_task()
     graph = merged_graph(task)
