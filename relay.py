@@ -116,6 +116,7 @@ class Task:
     trust_z: float | None = None  # a zone holds only states within this many std of its node's training data
     handover_regression: bool = False  # our addition: refit V_parent on the child's hand-over states at every check
     distance: Callable[[np.ndarray], float] | None = None  # forward distance of an episode (T+1, obs_dim), reported
+    time_up: Callable[[np.ndarray], float] | None = None  # seconds on its feet in an episode (T+1, obs_dim), reported
     subtasks: list[Subtask] | None = None  # MANUAL mode: the nodes, in training order
     mode: str = "auto"  # "auto": Alg. 1 with Eq. 3; "manual": train `subtasks`
     switching: str = "parent"  # execution: "parent" (to the parent only), "any" (also non-parent), "max" (NR)
@@ -207,6 +208,18 @@ def robot_forward_distance(cls) -> Callable[[np.ndarray], float]:
     return lambda obs: float(np.sum(obs[1:, i_xdot] * robot_up(cls, obs[1:])) * cls.dt)
 
 
+def robot_time_up(cls) -> Callable[[np.ndarray], float]:
+    """Seconds from the moment the torso first gets inside the root's bounds to the moment it
+    first leaves them again (or the episode ends) in an episode (T+1, obs_dim); 0 if never up."""
+    def time_up(obs: np.ndarray) -> float:
+        up = robot_up(cls, obs)
+        if not up.any():
+            return 0.0
+        after = up[int(np.argmax(up)):]
+        return float((np.argmin(after) if not after.all() else len(after)) * cls.dt)
+    return time_up
+
+
 def robot_success(cls, min_distance: float = 1.0) -> Callable[[np.ndarray, bool], bool]:
     """Success of the getting-up and push tasks: the torso gets inside the root's bounds
     (height above cls.root_height[0], |theta| < cls.root_angle), never leaves them again
@@ -249,7 +262,7 @@ def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
         state_low=np.array([0.0, 0.0, -math.pi, *q_lo, -3.0, -3.0, -10.0, *[-15.0] * n]),
         state_high=np.array([0.0, 2.0, math.pi, *q_hi, 3.0, 3.0, 10.0, *[15.0] * n]),
         root_termination=lambda obs: cls.root_failed(np.hstack([np.zeros((len(obs), 1)), obs])),
-        success=robot_success(cls), distance=robot_forward_distance(cls), obs_names=obs_names,
+        success=robot_success(cls), distance=robot_forward_distance(cls), time_up=robot_time_up(cls), obs_names=obs_names,
         root_steps=600_000, node_steps=1_500_000, min_steps=300_000, patience=6, node_success=0.8, node_eval_every=25,
         trust_z=4.0, handover_regression=True,
         node_eval_episodes=16, max_nodes=5, success_target=0.8,
@@ -1746,6 +1759,13 @@ def render_graph(task: Task, graph: list[Node], path: Path, seed: int, fps: int 
     return len(images)
 
 
+def episode_measures(task: Task, ro: Rollouts) -> dict:
+    """Means over the rollouts of the task's per-episode measures (None where it has none)."""
+    def mean(fn):
+        return None if fn is None else float(np.mean([fn(o) for o in ro.obs]))
+    return {"mean_distance": mean(task.distance), "mean_time_up": mean(task.time_up)}
+
+
 def summary(task: Task, graph: list[Node], ev: Rollouts, seed: int, wall: float | None,
             trained: list[Node] | None = None) -> dict:
     """The CLI's result table; with more than one node, node 0 alone from the same starts
@@ -1756,14 +1776,13 @@ def summary(task: Task, graph: list[Node], ev: Rollouts, seed: int, wall: float 
     if len(graph) > 1:
         ro = execute(task, graph[:1], ev.starts, seed)
         alone = {"success_rate": float(ro.success.mean()), "mean_return": float(ro.returns.mean()),
-                 "mean_distance": None if task.distance is None else float(np.mean([task.distance(o) for o in ro.obs]))}
+                 **episode_measures(task, ro)}
     trained = trained or graph
     return {"root_alone": alone, "task": task.name, "seed": seed, "nodes": len(graph), "trained_nodes": len(trained),
             "samples": int(sum(n.samples for n in trained)), "checks": [n.check for n in trained],
             "wall_seconds": None if wall is None else round(wall, 1),
             "node_seconds": round(sum(n.seconds for n in trained), 1), "success_rate": float(ev.success.mean()),
-            "mean_return": float(ev.returns.mean()), "eval_episodes": len(ev.returns),
-            "mean_distance": None if task.distance is None else float(np.mean([task.distance(o) for o in ev.obs])),
+            "mean_return": float(ev.returns.mean()), "eval_episodes": len(ev.returns), **episode_measures(task, ev),
             "per_node": [{"node": k, "parent": n.parent, "mu_rho": np.round(n.mu, 4).tolist(), "v_bar": n.v_bar,
                           "samples": n.samples, "seconds": round(n.seconds, 1), "chain": n.chain,
                           "edge_of": n.edge_of} for k, n in enumerate(graph)]}
@@ -1792,13 +1811,16 @@ def print_summary(s: dict, log=print) -> None:
         + (f"{s['wall_seconds']:.0f} s; " if s.get("wall_seconds") is not None else
            f"{s['node_seconds']:.0f} s of node training; ")
         + f"success from rho {100 * s['success_rate']:.0f}% over {s['eval_episodes']} rollouts, "
-        f"mean return {s['mean_return']:.1f}" + ("" if s.get("mean_distance") is None else
-                                                  f", mean forward distance {s['mean_distance']:.2f} m"))
+        f"mean return {s['mean_return']:.1f}" + _measures(s))
     a = s.get("root_alone")
     if a:
         log(f"node 0 alone from the same starts: success {100 * a['success_rate']:.0f}%, mean return "
-            f"{a['mean_return']:.1f}" + ("" if a["mean_distance"] is None else
-                                         f", mean forward distance {a['mean_distance']:.2f} m"))
+            f"{a['mean_return']:.1f}" + _measures(a))
+
+
+def _measures(s: dict) -> str:
+    return (("" if s.get("mean_distance") is None else f", mean forward distance {s['mean_distance']:.2f} m")
+            + ("" if s.get("mean_time_up") is None else f", up {s['mean_time_up']:.2f} s before the first fall"))
 
 
 class _Parser(argparse.ArgumentParser):

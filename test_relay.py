@@ -825,6 +825,9 @@ def test_robot_success_needs_getting_up_not_falling_and_moving_forward():
     still[:, i_xdot] = 0.1  # 0.4 m after getting up
     assert not task.success(still, False)
     assert task.distance(obs) == pytest.approx(1000 * 1.0 * envs.Hopper.dt)
+    dt = envs.Hopper.dt
+    assert task.time_up(obs) == pytest.approx(1001 * dt) and task.time_up(lying) == 0.0
+    assert task.time_up(gets_up) == pytest.approx(501 * dt) and task.time_up(falls) == pytest.approx(300 * dt)
 
 
 def test_cli_renders_the_graph_with_the_node_in_control(tmp_path):
