@@ -188,9 +188,10 @@ def cartpole_task() -> Task:
                   Subtask(np.array([0.0, pi, 0.0, 0.0]), np.array([0.3, 0.8, 0.5, 1.5]), 1)],
         angles=(1,), direction=cartpole_side,
         # Alg. 2 (--chains 2): the first root leans right (theta < 0: towards +x), the second
-        # left; narrower in theta than rho_0, so that each root's good zone lies on its side
-        chain_roots=[(np.array([0.0, -0.5, 0.0, 0.0]), np.array([0.3, 0.4, 0.5, 1.5])),
-                     (np.array([0.0, 0.5, 0.0, 0.0]), np.array([0.3, 0.4, 0.5, 1.5]))],
+        # left; one-sided (sigma_theta 0.2, sigma_theta_dot 0.5), so that each root's good zone
+        # lies on its side (with 0.4 and 1.5 both chains' Eq. 3 steps went to theta < 0)
+        chain_roots=[(np.array([0.0, -0.5, 0.0, 0.0]), np.array([0.3, 0.2, 0.5, 0.5])),
+                     (np.array([0.0, 0.5, 0.0, 0.0]), np.array([0.3, 0.2, 0.5, 0.5]))],
     )
 
 
