@@ -116,7 +116,7 @@ class Task:
     trust_z: float | None = None  # a zone holds only states within this many std of its node's training data
     handover_regression: bool = False  # our addition: refit V_parent on the child's hand-over states at every check
     distance: Callable[[np.ndarray], float] | None = None  # forward distance of an episode (T+1, obs_dim), reported
-    time_up: Callable[[np.ndarray], float] | None = None  # seconds on its feet in an episode (T+1, obs_dim), reported
+    time_up: Callable[[np.ndarray], float] | None = None  # longest time on its feet in an episode (T+1, obs_dim), reported
     subtasks: list[Subtask] | None = None  # MANUAL mode: the nodes, in training order
     mode: str = "auto"  # "auto": Alg. 1 with Eq. 3; "manual": train `subtasks`
     switching: str = "parent"  # execution: "parent" (to the parent only), "any" (also non-parent), "max" (NR)
@@ -210,14 +210,12 @@ def robot_forward_distance(cls) -> Callable[[np.ndarray], float]:
 
 
 def robot_time_up(cls) -> Callable[[np.ndarray], float]:
-    """Seconds from the moment the torso first gets inside the root's bounds to the moment it
-    first leaves them again (or the episode ends) in an episode (T+1, obs_dim); 0 if never up."""
+    """The longest time (s) the torso stays inside the root's bounds without a break in an
+    episode (T+1, obs_dim); 0 if never up. (Getting up passes through the bounds briefly, so
+    the first stretch up is not the one that counts.)"""
     def time_up(obs: np.ndarray) -> float:
-        up = robot_up(cls, obs)
-        if not up.any():
-            return 0.0
-        after = up[int(np.argmax(up)):]
-        return float((np.argmin(after) if not after.all() else len(after)) * cls.dt)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], robot_up(cls, obs).astype(int), [0]])))
+        return float((edges[1::2] - edges[::2]).max(initial=0) * cls.dt)  # stretches [start, end)
     return time_up
 
 
@@ -1820,7 +1818,7 @@ def print_summary(s: dict, log=print) -> None:
 
 def _measures(s: dict) -> str:
     return (("" if s.get("mean_distance") is None else f", mean forward distance {s['mean_distance']:.2f} m")
-            + ("" if s.get("mean_time_up") is None else f", up {s['mean_time_up']:.2f} s before the first fall"))
+            + ("" if s.get("mean_time_up") is None else f", longest time up {s['mean_time_up']:.2f} s"))
 
 
 class _Parser(argparse.ArgumentParser):

@@ -828,6 +828,9 @@ def test_robot_success_needs_getting_up_not_falling_and_moving_forward():
     dt = envs.Hopper.dt
     assert task.time_up(obs) == pytest.approx(1001 * dt) and task.time_up(lying) == 0.0
     assert task.time_up(gets_up) == pytest.approx(501 * dt) and task.time_up(falls) == pytest.approx(300 * dt)
+    passes = gets_up.copy()
+    passes[100:110, 0] = 1.2  # passing through the bounds on the way up: the longest stretch counts
+    assert task.time_up(passes) == pytest.approx(501 * dt)
 
 
 def test_cli_renders_the_graph_with_the_node_in_control(tmp_path):
