@@ -295,11 +295,7 @@ TASKS: dict[str, Callable[[], Task]] = {
     "cartpole": cartpole_task,
     "hopper": lambda: robot_task("hopper", "RelayHopper-v0", envs.Hopper, "supine"),
     "walker-push": lambda: robot_task("walker-push", "RelayWalker2D-v0", envs.Walker2D, "pushed", success_target=0.9),
-    # from supine the root gets a longer budget and a higher bar, without patience: with 600k and
-    # 80 % it walked from rho_0 in 81 % of its last check and about half of every child's
-    # hand-overs then fell
-    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7,
-                                 root_steps=2_000_000, root_success=0.95, root_patience=False),
+    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7),
     "humanoid": humanoid_task,
 }
 
