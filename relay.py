@@ -99,7 +99,7 @@ class Task:
     root_steps: int = 200_000  # PPO budget of the root (an upper bound: see node_success)
     node_steps: int = 300_000  # PPO budget of every later node
     node_success: float = 0.9  # a node is done when its chain succeeds this often from rho_k, twice in a row
-    root_success: float | None = None  # our addition: the root's bar instead (None: node_success); every chain ends in it
+    root_success: float | None = None  # our addition: the root's own bar (None: node_success); every chain ends in it
     root_patience: bool = True  # False: `patience` does not stop the root (it trains to root_success or root_steps)
     node_eval_every: int = 5  # PPO updates between those checks
     node_eval_episodes: int = 32
@@ -261,7 +261,8 @@ def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
         state_low=np.array([0.0, 0.0, -math.pi, *q_lo, -3.0, -3.0, -10.0, *[-15.0] * n]),
         state_high=np.array([0.0, 2.0, math.pi, *q_hi, 3.0, 3.0, 10.0, *[15.0] * n]),
         root_termination=lambda obs: cls.root_failed(np.hstack([np.zeros((len(obs), 1)), obs])),
-        success=robot_success(cls), distance=robot_forward_distance(cls), time_up=robot_time_up(cls), obs_names=obs_names,
+        success=robot_success(cls), distance=robot_forward_distance(cls), time_up=robot_time_up(cls),
+        obs_names=obs_names,
         root_steps=600_000, node_steps=1_500_000, min_steps=300_000, patience=6, node_success=0.8, node_eval_every=25,
         trust_z=4.0, handover_regression=True,
         node_eval_episodes=16, max_nodes=5, success_target=0.8,
