@@ -1376,14 +1376,14 @@ def compare(task: Task, out: Path, seeds: list[int], every: int, episodes: int, 
     so an interrupted comparison continues."""
     results = []
     for seed in seeds:
-        auto = None
+        auto, auto_samples = None, 0
         for method in methods:
             folder = out / f"seed{seed}" / method.lower()
             rfile = folder / "result.json"
             if rfile.exists():
                 results.append(json.loads(rfile.read_text()))
                 if method == "AUTO":
-                    auto = load_graph(task, folder, seed)
+                    auto, auto_samples = handed_out(task, folder)[0], results[-1]["samples"]
                 continue
             if method in ("ONE", "NR", "CL") and auto is None:
                 raise RelayError(f"{method} needs AUTO's graph for seed {seed}: include AUTO in the methods")
@@ -1394,20 +1394,24 @@ def compare(task: Task, out: Path, seeds: list[int], every: int, episodes: int, 
             t0 = time.perf_counter()
             if method in ("AUTO", "MANUAL"):
                 _start_afresh(folder)
-                graph = learn_relay_networks(train_task, folder, seed, log=log, mode=method.lower(), curve=curve)
+                learn_relay_networks(train_task, folder, seed, log=log, mode=method.lower(), curve=curve)
+                graph, trained = handed_out(task, folder)  # what Alg. 1 handed out; samples: every trained node
                 if method == "AUTO":
-                    auto = graph
-            elif method == "ONE":
-                graph = train_one(task, sum(n.samples for n in auto), seed, log, one_hidden(task, auto), curve)
-            elif method == "NR":
-                graph = train_nr(task, auto, seed, log, curve)
+                    auto, auto_samples = graph, sum(n.samples for n in trained)
             else:
-                graph = train_cl(task, auto, seed, log, curve)
-            save_graph(task, graph, folder, seed, mode="manual" if method == "MANUAL" else "auto")
+                if method == "ONE":
+                    graph = train_one(task, auto_samples, seed, log, one_hidden(task, auto), curve)
+                elif method == "NR":
+                    graph = train_nr(task, auto, seed, log, curve)
+                else:
+                    graph = train_cl(task, auto, seed, log, curve)
+                trained = graph
+                save_graph(task, graph, folder, seed)
+            samples = int(sum(n.samples for n in trained))
             ev = execute(exec_task, graph, curve.starts, curve.seed)  # the curve's last point: the final controller
-            if curve.rows and curve.rows[-1]["samples"] == sum(n.samples for n in graph):
+            if curve.rows and curve.rows[-1]["samples"] == samples:
                 curve.rows.pop()
-            curve.rows.append({"samples": int(sum(n.samples for n in graph)), "mean_return": float(ev.returns.mean()),
+            curve.rows.append({"samples": samples, "mean_return": float(ev.returns.mean()),
                                "success_rate": float(ev.success.mean())})
             r = {"method": method, "seed": seed, "nodes": len(graph), "samples": curve.rows[-1]["samples"],
                  "hidden": list(graph[0].agent.hidden), "seconds": round(time.perf_counter() - t0, 1),
@@ -1520,10 +1524,11 @@ def alpha_sweep(task: Task, out: Path, seeds: list[int], alphas: list[float], ev
                     curve.rows = [r for r in json.loads((root / "result.json").read_text())["curve"]
                                   if r["samples"] <= meta["nodes"][0]["samples"]]
                     curve.next = (curve.rows[-1]["samples"] // every + 1) * every if curve.rows else every
-                graph = learn_relay_networks(_with(task, alpha=a), folder, seed, log=log, curve=curve, resume=resume)
+                learn_relay_networks(_with(task, alpha=a), folder, seed, log=log, curve=curve, resume=resume)
+                graph, trained = handed_out(task, folder)  # samples count every trained node
                 ev = execute(task, graph, curve.starts, curve.seed)
                 rfile.write_text(json.dumps({"alpha": a, "seed": seed, "nodes": len(graph),
-                                             "samples": int(sum(n.samples for n in graph)),
+                                             "samples": int(sum(n.samples for n in trained)),
                                              "final_return": float(ev.returns.mean()),
                                              "final_success": float(ev.success.mean()), "curve": curve.rows}, indent=1))
             rows.append(json.loads(rfile.read_text()))
@@ -1538,7 +1543,7 @@ def size_sweep(task: Task, out: Path, seeds: list[int], fractions: list[float], 
     rows = []
     for seed in seeds:
         compare(task, compare_out, [seed], every, episodes, log, methods=("AUTO",), write=False)
-        auto = load_graph(task, compare_out / f"seed{seed}" / "auto", seed)
+        auto, trained = handed_out(task, compare_out / f"seed{seed}" / "auto")
         for f in fractions:
             folder = out / f"size{f:g}" / f"seed{seed}"
             rfile = folder / "result.json"
@@ -1546,7 +1551,7 @@ def size_sweep(task: Task, out: Path, seeds: list[int], fractions: list[float], 
                 hidden = one_hidden(task, auto, f)
                 log(f"=== ONE with hidden {hidden} ({100 * f:.0f}% of AUTO's neurons), seed {seed}")
                 curve = TestingCurve(task, every, episodes, seed + 500)
-                graph = train_one(task, sum(n.samples for n in auto), seed, log, hidden, curve)
+                graph = train_one(task, sum(n.samples for n in trained), seed, log, hidden, curve)
                 save_graph(task, graph, folder, seed)
                 ev = execute(task, graph, curve.starts, curve.seed)
                 rfile.write_text(json.dumps({"fraction": f, "hidden": list(hidden), "seed": seed,

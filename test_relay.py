@@ -1057,6 +1057,20 @@ def test_alg1_keeps_the_best_graph_as_it_was_when_checked(tmp_path):
     assert any("handed out the best, the first 2 nodes" in l for l in lines)
 
 
+def test_comparison_counts_every_node_alg1_trained_when_it_hands_out_fewer(tmp_path):
+    task = small_task(keep_best=True, graph_patience=None, handover_regression=True, success_target=2.0,
+                      max_nodes=3, eval_episodes=8, success=lambda obs, failed: not failed)
+    for st in task.subtasks:
+        st.steps = 256
+    results = relay.compare(task, tmp_path, [6], every=128, episodes=3, log=lambda *_: None,
+                            methods=("AUTO", "ONE"), write=False)
+    auto, one = results
+    handed, trained = relay.handed_out(task, tmp_path / "seed6" / "auto")
+    assert (len(handed), len(trained)) == (2, 3)  # the same seed as above: 2 of 3 nodes handed out
+    assert auto["nodes"] == 2 and auto["samples"] == sum(n.samples for n in trained) > sum(n.samples for n in handed)
+    assert auto["curve"][-1]["samples"] == auto["samples"] and one["samples"] == auto["samples"]
+
+
 def test_alg1_stops_when_the_last_nodes_made_the_graph_worse(tmp_path):
     task = small_task(keep_best=True, graph_patience=1, handover_regression=True, success_target=2.0, max_nodes=4,
                       eval_episodes=8, success=lambda obs, failed: not failed)
