@@ -482,12 +482,12 @@ def start_nodes(task: Task, graph: list[Node], obs: np.ndarray, allowed: np.ndar
     failing chain always had the highest V). Within one chain the two rules differ only where
     an ancestor's zone holds s but the zone in between does not.
     """
-    first = np.flatnonzero(allowed)
-    zone, v = (np.stack(z) for z in zip(*(in_zone(task, graph[k], obs) for k in first)))  # (K, B)
-    if task.start_rule == "value":
-        return first[np.argmax(v, axis=0)]
-    if task.start_rule != "zone":
+    if task.start_rule not in ("value", "zone"):
         raise RelayError(f"task.start_rule must be 'value' or 'zone', got {task.start_rule!r}")
+    first = np.flatnonzero(allowed)
+    if task.start_rule == "value":
+        return first[np.argmax(np.stack([value(graph[k], obs) for k in first]), axis=0)]
+    zone, v = (np.stack(z) for z in zip(*(in_zone(task, graph[k], obs) for k in first)))  # (K, B)
     rank = np.where(zone, np.array([depth(graph, k) for k in first])[:, None], len(graph))  # outside: last
     return first[np.argmax(np.where(rank == rank.min(0), v, -np.inf), axis=0)]
 
@@ -1164,14 +1164,10 @@ def plot_graph(task: Task, graph: list[Node], path: Path) -> bool:
     plt = _pyplot()
     if plt is None:
         return False
-    depth, pos = {}, {}
-    for k, n in enumerate(graph):  # parents come before children
-        depth[k] = 0 if n.parent is None else depth[n.parent] + 1
-    for k, n in enumerate(graph):
-        if n.edge_of is None:
-            pos[k] = (3.0 * n.chain, -depth[k])
+    level = [depth(graph, k) for k in range(len(graph))]
+    pos = {k: (3.0 * n.chain, -level[k]) for k, n in enumerate(graph) if n.edge_of is None}
     chains = sorted({n.chain for n in graph})
-    fig, ax = plt.subplots(figsize=(3.2 * len(chains) + 1.5, 1.6 * (max(depth.values()) + 2)))
+    fig, ax = plt.subplots(figsize=(3.2 * len(chains) + 1.5, 1.6 * (max(level) + 2)))
     top = (1.5 * (len(chains) - 1), 1.0)
     box = {"N-bar": ax.text(*top, "N-bar", ha="center", va="center",
                             bbox={"boxstyle": "round", "fc": "w", "ec": "grey"})}
@@ -1193,7 +1189,7 @@ def plot_graph(task: Task, graph: list[Node], path: Path) -> bool:
         ax.text(*mid, f"edge {k}: V-bar {n.v_bar:.4g}" + (f"\n{n.samples:,d} samples" if n.edge_of is not None else ""),
                 fontsize=7, color=colour, ha="center", va="center", bbox={"fc": "w", "ec": "none", "alpha": 0.8})
     ax.set_xlim(-1.6, 3.0 * (len(chains) - 1) + 1.6)
-    ax.set_ylim(-max(depth.values()) - 0.6, 1.5)
+    ax.set_ylim(-max(level) - 0.6, 1.5)
     ax.axis("off")
     ax.set_title(f"{task.name}: relay graph, {len(chains)} chain(s); dashed: merge edge")
     fig.tight_layout()
