@@ -164,6 +164,15 @@ def _check_finite(name: str, x):
         raise NonFiniteError(f"non-finite {name} (NaN or inf) during PPO training")
 
 
+def clip_grad_norm(params: list, max_norm: float) -> None:
+    """Scale all gradients by min(1, max_norm / (||g|| + 1e-6)), ||g|| the norm of them all
+    concatenated: torch's clip_grad_norm_ with the same ops (same numbers), without its
+    per-call grouping by device and dtype (~80 us of a ~1.1 ms minibatch step here)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+    torch._foreach_mul_(grads, torch.clamp(max_norm / (total + 1e-6), max=1.0))
+
+
 StepHook = Callable[[np.ndarray], "tuple[np.ndarray, np.ndarray]"]
 
 
@@ -283,9 +292,10 @@ class PPO:
                 loss = pg_loss + cfg.vf_coef * v_loss
                 if cfg.ent_coef:  # the Gaussian's entropy is state-independent; off by default (a speed-up)
                     loss = loss - cfg.ent_coef * (agent.log_std + 0.5 * np.log(2 * np.pi * np.e)).sum()
-                self.opt.zero_grad()
+                for p in self.params:  # = self.opt.zero_grad(), without its profiler hook (~30 us a step)
+                    p.grad = None
                 loss.backward()
-                nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
+                clip_grad_norm(self.params, cfg.max_grad_norm)
                 self.opt.step()
                 stats += [pg_loss.detach(), v_loss.detach()]
         pg, vl = torch.stack(stats).view(-1, 2).mean(0).tolist()

@@ -16,7 +16,7 @@ from gymnasium.utils.env_checker import check_env
 
 import envs
 import relay
-from ppo import PPO, Agent, NonFiniteError, PPOConfig, fit_value, gae
+from ppo import PPO, Agent, NonFiniteError, PPOConfig, clip_grad_norm, fit_value, gae
 
 torch.set_num_threads(1)
 HERE = Path(__file__).parent
@@ -373,6 +373,24 @@ def test_ppo_learns_a_trivially_learnable_task():
     assert np.mean(returns[-3:]) > 0.3 * np.mean(returns[:3])  # the squared error drops by >70%
     obs = np.linspace(-1, 1, 9, dtype=np.float32)[:, None]
     assert np.abs(ppo.agent.act(obs)[:, 0] - obs[:, 0]).mean() < 0.25
+
+
+def test_clip_grad_norm_gives_torch_clip_grad_norm_bit_for_bit():
+    """ppo.clip_grad_norm (the speed-up) computes what torch.nn.utils.clip_grad_norm_ does,
+    to the bit, for gradients above and below the bound (a run trains the same numbers)."""
+    torch.manual_seed(0)
+    params = list(Agent(11, 3).parameters())
+    for scale in (1e-3, 0.1, 10.0):
+        grads = [scale * torch.randn_like(p) for p in params]
+        for p, g in zip(params, grads):
+            p.grad = g.clone()
+        torch.nn.utils.clip_grad_norm_(params, 0.5)
+        expected = [p.grad.clone() for p in params]
+        for p, g in zip(params, grads):
+            p.grad = g.clone()
+        clip_grad_norm(params, 0.5)
+        assert all(torch.equal(p.grad, e) for p, e in zip(params, expected))
+    assert torch.linalg.vector_norm(torch.cat([p.grad.flatten() for p in params])) == pytest.approx(0.5, rel=1e-4)
 
 
 def test_nonfinite_observation_stops_training_with_a_clear_error():
