@@ -145,6 +145,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--steps", type=int, default=50_000, help="training budget per run")
     p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--first-seed", type=int, default=0, help="seeds are first-seed .. first-seed + seeds - 1")
     p.add_argument("--envs", default="cartpole,pendulum", help=f"comma-separated, from {sorted(ENVS)}")
     p.add_argument("--minibatch", type=int, default=MINIBATCH, help="our PPO's minibatch (SB3 keeps 64)")
     p.add_argument("--out", type=Path, default=ROOT / "benchmark" / "results")
@@ -155,7 +156,7 @@ def main():
     for name in args.envs.split(","):
         env_id = ENVS[name]
         raw = step_rate(env_id, 20_000)
-        for seed in range(args.seeds):
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
             ours, sb3 = run_pair(env_id, args.steps, seed, cfg)
             q25, q50, q75 = np.quantile(ours.pop("pair_ratios"), [0.25, 0.5, 0.75])
             env_s = ours["samples"] / raw
