@@ -296,10 +296,10 @@ TASKS: dict[str, Callable[[], Task]] = {
     "cartpole": cartpole_task,
     "hopper": lambda: robot_task("hopper", "RelayHopper-v0", envs.Hopper, "supine"),
     "walker-push": lambda: robot_task("walker-push", "RelayWalker2D-v0", envs.Walker2D, "pushed", success_target=0.9),
-    # gamma 0.995 (V looks ~2 s ahead, not ~1 s): a walker falls seconds after a hand-over that
-    # V_0 at 0.99 called good; session 6 measured 16 % -> 51 % from supine (README)
+    # gamma 0.998 (V looks ~4 s ahead, not ~1 s): a walker falls seconds after a hand-over that
+    # V_0 at 0.99 called good; from supine 16 % at 0.99, 51 % at 0.995, 100 % at 0.998 (README)
     "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7,
-                                 ppo=PPOConfig(gamma=0.995)),
+                                 ppo=PPOConfig(gamma=0.998)),
     "humanoid": humanoid_task,
 }
 
