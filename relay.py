@@ -9,7 +9,8 @@ reaching states the parent's value function calls good, where control is handed 
 
     Task ............. the MDP and the user's choices, as data (cartpole, robots, humanoid)
     Alg. 3 ........... compute_threshold (V-bar by an exhaustive 1-D split)
-    Eq. 3 ............ next_mu_rho (scipy SLSQP, torch autograd Jacobians), Appendix D w
+    Eq. 3 ............ next_mu_rho (scipy SLSQP, torch autograd Jacobians), Appendix D w;
+                       solve_eq3 (Alg. 1 line 12: over the node's zone, trust test included)
     Eq. 4 ............ relay_hook (hand-over termination and bonus alpha * V_parent)
     Alg. 1 ........... learn_relay_networks, with the additional value regression;
                        MANUAL mode (Task.subtasks instead of Eq. 3)
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import json
 import math
 import os
@@ -695,6 +697,47 @@ def next_mu_rho(V: Callable[[torch.Tensor], torch.Tensor], v_bar: float, x0: np.
     return res.x, info
 
 
+def trust_constraint(task: Task, node: Node) -> Callable | None:
+    """The zone's trust test of `in_zone` as C(s) >= 0 for Eq. 3 (None without
+    task.trust_z): every observation entry within trust_z std of what node k trained on,
+    2 * obs_dim linear constraints trust_z -/+ z(s) >= 0."""
+    if task.trust_z is None:
+        return None
+    rms = node.agent.obs_rms
+    mean, std = rms.mean.double(), torch.sqrt(rms.var.double() + 1e-8)
+
+    def constraint(s, xp=torch):
+        z = (task.obs_of_state(s, xp) - mean) / std
+        return torch.cat([task.trust_z - z, task.trust_z + z])
+    return constraint
+
+
+def solve_eq3(task: Task, node: Node) -> tuple[np.ndarray, dict]:
+    """Alg. 1 line 12: mu_rho_{k+1} by Eq. 3 over node k's good zone, searched from
+    `eq3_starts`, under the task's C(s) and state box.
+
+    Eq. 3's "V_k(s) >= V-bar_k" stands for "s is in node k's zone", so with task.trust_z
+    the answer must also pass the zone's trust test. Without it, V_0 of a walker root
+    trained standing rated lying flat (y 11.9 std, theta 11.5 std from its data) at
+    V-bar_0, and Eq. 3 put rho_1 there, where the root's zone never holds a state (walker
+    seed 2, session 7). We solve with C(s) first and again with the trust test added
+    (`trust_constraint`) only when that answer fails it: a constraint the argmin already
+    meets leaves it where it is, and the first solve keeps every result measured before
+    (SLSQP's path with extra inactive constraints differs in the last bits)."""
+    solve = functools.partial(next_mu_rho, value_of_state(task, node), node.v_bar, eq3_starts(task, node),
+                              task.mu_rho, node.w, bounds=list(zip(task.state_low, task.state_high)),
+                              difference=task.difference)
+    mu, info = solve(constraint=task.constraint)
+    trust = trust_constraint(task, node)
+    info["trust"] = ""
+    if trust is not None and float(trust(torch.as_tensor(mu)).min()) < 0.0:
+        def both(s, xp=torch):
+            return trust(s, xp) if task.constraint is None else torch.cat([task.constraint(s, xp), trust(s, xp)])
+        mu, info = solve(constraint=both)
+        info["trust"] = f" (re-solved inside the zone's trust region, trust_z {task.trust_z:g})"
+    return mu, info
+
+
 def value_of_state(task: Task, node: Node) -> Callable[[torch.Tensor], torch.Tensor]:
     """V_k as a differentiable function of the state, through task.obs_of_state."""
     def V(s):
@@ -1044,11 +1087,9 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
                 continue
             # line 12 (Alg. 2 line 14): rho_{k+1} from Eq. 3, starting the search at mu_{rho_k}
             node = graph[k]
-            mu, info = next_mu_rho(value_of_state(task, node), node.v_bar, eq3_starts(task, node), task.mu_rho,
-                                   node.w, task.constraint, list(zip(task.state_low, task.state_high)),
-                                   task.difference)
+            mu, info = solve_eq3(task, node)
             log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{len(graph)} = {np.round(mu, 3).tolist()}  V_{k} = {info['v']:.1f} "
-                f"(V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}")
+                f"(V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}{info['trust']}")
             label = None if chains is None else f"chain {i} node {len(graph)}"
             near = nearest_node(task, graph, mu, task.sigma_node, i) if chains is not None else None
             if near is not None:

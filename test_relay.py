@@ -225,6 +225,30 @@ def test_eq3_differentiates_through_a_real_value_network():
     assert info["objective_end"] < info["objective_start"]
 
 
+def test_eq3_stays_inside_the_zones_trust_region():
+    # V rises with the cart position x only, so from an upright root's data it also rates the
+    # hanging mu_rho as good: the plain Eq. 3 answer hangs (theta = pi), |z| = 20 in cos(theta)
+    # from what the node trained on, outside the zone of in_zone. solve_eq3 re-solves with the
+    # trust test and stops where cos(theta) = 1 - trust_z * std = 0.6.
+    task = relay.cartpole_task()
+    node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=0), t0=True, w=1.0)
+    node.agent.obs_rms.mean[1], node.agent.obs_rms.var[1] = 1.0, 0.1 ** 2  # the root saw cos(theta) = 1 +- 0.1
+    V = relay.value_of_state(task, node)
+    node.v_bar = float(V(torch.tensor([-0.3, math.pi, 0.0, 0.0], dtype=torch.float64)).detach())
+    plain, _ = relay.next_mu_rho(V, node.v_bar, node.mu, task.mu_rho, node.w, task.constraint,
+                                 list(zip(task.state_low, task.state_high)), task.difference)
+    assert math.cos(plain[1]) == pytest.approx(-1.0, abs=1e-3) and plain[0] == pytest.approx(-0.3, abs=1e-3)
+    task.trust_z = 4.0
+    mu, info = relay.solve_eq3(task, node)
+    assert info["trust"] and info["success"]
+    assert math.cos(mu[1]) == pytest.approx(0.6, abs=1e-3) and mu[0] == pytest.approx(-0.3, abs=1e-3)
+    assert float(relay.trust_constraint(task, node)(torch.as_tensor(mu)).min()) >= -1e-6
+    assert float(V(torch.as_tensor(mu)).detach()) >= node.v_bar - 1e-6
+    task.trust_z = 25.0  # the plain answer passes the test: kept as it is, to the bit
+    same, info = relay.solve_eq3(task, node)
+    assert info["trust"] == "" and same.tobytes() == plain.tobytes()
+
+
 def test_appendix_d_w_balances_the_two_terms():
     v_good, mu_k, mu_rho = np.array([100.0, 300.0]), np.zeros(2), np.array([3.0, 4.0])
     w = relay.appendix_d_w(v_good, mu_k, mu_rho)
