@@ -115,7 +115,7 @@ class Task:
     min_steps: int = 0  # no early stop of a node before this many samples
     patience: int | None = None  # also stop a node after this many checks without a better chain success (from min_steps on)
     confusion_episodes: int = 0  # > 0: record Fig. 3c/d confusion matrices for every node (extra rollouts)
-    trust_z: float | None = None  # a zone holds only states within this many std of its node's training data
+    trust_z: float | None = None  # zones and Eq. 3 (solve_eq3) hold only states within this many std of the node's data
     handover_regression: bool = False  # our addition: refit V_parent on the child's hand-over states at every check
     distance: Callable[[np.ndarray], float] | None = None  # forward distance of an episode (T+1, obs_dim), reported
     time_up: Callable[[np.ndarray], float] | None = None  # longest time on its feet in an episode (T+1, obs_dim), reported
