@@ -354,10 +354,16 @@ def in_zone(task: Task, node: Node, obs: np.ndarray) -> tuple[np.ndarray, np.nda
     if _uses_t0(node) and task.root_termination is not None:
         zone &= ~np.asarray(task.root_termination(obs), bool)
     if task.trust_z is not None:
-        rms = node.agent.obs_rms
-        z = (obs - rms.mean.numpy()) / np.sqrt(rms.var.numpy() + 1e-8)
-        zone &= np.abs(z).max(-1) <= task.trust_z
+        zone &= np.abs(obs_z(node, obs)).max(-1) <= task.trust_z
     return zone, v
+
+
+def obs_z(node: Node, obs, xp=np):
+    """Observations in std of what node k trained on (its observation normaliser), for the
+    zone's trust test; numpy, or differentiable torch with xp=torch (Eq. 3)."""
+    rms = node.agent.obs_rms
+    mean, var = (rms.mean.numpy(), rms.var.numpy()) if xp is np else (rms.mean, rms.var)
+    return (obs - mean) / xp.sqrt(var + 1e-8)
 
 
 # ---------------------------------------------------------------------------------------
@@ -703,11 +709,9 @@ def trust_constraint(task: Task, node: Node) -> Callable | None:
     2 * obs_dim linear constraints trust_z -/+ z(s) >= 0."""
     if task.trust_z is None:
         return None
-    rms = node.agent.obs_rms
-    mean, std = rms.mean.double(), torch.sqrt(rms.var.double() + 1e-8)
 
     def constraint(s, xp=torch):
-        z = (task.obs_of_state(s, xp) - mean) / std
+        z = obs_z(node, task.obs_of_state(s, xp), xp)
         return torch.cat([task.trust_z - z, task.trust_z + z])
     return constraint
 
@@ -729,12 +733,12 @@ def solve_eq3(task: Task, node: Node) -> tuple[np.ndarray, dict]:
                               difference=task.difference)
     mu, info = solve(constraint=task.constraint)
     trust = trust_constraint(task, node)
-    info["trust"] = ""
-    if trust is not None and float(trust(torch.as_tensor(mu)).min()) < 0.0:
+    resolved = trust is not None and float(trust(torch.as_tensor(mu)).min()) < 0.0
+    if resolved:
         def both(s, xp=torch):
             return trust(s, xp) if task.constraint is None else torch.cat([task.constraint(s, xp), trust(s, xp)])
         mu, info = solve(constraint=both)
-        info["trust"] = f" (re-solved inside the zone's trust region, trust_z {task.trust_z:g})"
+    info["trust_resolved"] = resolved
     return mu, info
 
 
@@ -1089,7 +1093,9 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
             node = graph[k]
             mu, info = solve_eq3(task, node)
             log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{len(graph)} = {np.round(mu, 3).tolist()}  V_{k} = {info['v']:.1f} "
-                f"(V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}{info['trust']}")
+                f"(V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}"
+                + (f" (re-solved inside the zone's trust region, trust_z {task.trust_z:g})"
+                   if info["trust_resolved"] else ""))
             label = None if chains is None else f"chain {i} node {len(graph)}"
             near = nearest_node(task, graph, mu, task.sigma_node, i) if chains is not None else None
             if near is not None:

@@ -240,13 +240,13 @@ def test_eq3_stays_inside_the_zones_trust_region():
     assert math.cos(plain[1]) == pytest.approx(-1.0, abs=1e-3) and plain[0] == pytest.approx(-0.3, abs=1e-3)
     task.trust_z = 4.0
     mu, info = relay.solve_eq3(task, node)
-    assert info["trust"] and info["success"]
+    assert info["trust_resolved"] and info["success"]
     assert math.cos(mu[1]) == pytest.approx(0.6, abs=1e-3) and mu[0] == pytest.approx(-0.3, abs=1e-3)
     assert float(relay.trust_constraint(task, node)(torch.as_tensor(mu)).min()) >= -1e-6
     assert float(V(torch.as_tensor(mu)).detach()) >= node.v_bar - 1e-6
     task.trust_z = 25.0  # the plain answer passes the test: kept as it is, to the bit
     same, info = relay.solve_eq3(task, node)
-    assert info["trust"] == "" and same.tobytes() == plain.tobytes()
+    assert not info["trust_resolved"] and same.tobytes() == plain.tobytes()
 
 
 def test_appendix_d_w_balances_the_two_terms():
