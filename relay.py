@@ -101,6 +101,7 @@ class Task:
     root_steps: int = 200_000  # PPO budget of the root (an upper bound: see node_success)
     node_steps: int = 300_000  # PPO budget of every later node
     node_success: float = 0.9  # a node is done when its chain succeeds this often from rho_k, twice in a row
+    check_success: Callable[[np.ndarray, bool], bool] | None = None  # the success of those checks (None: `success`)
     root_success: float | None = None  # our addition: the root's own bar (None: node_success); every chain ends in it
     root_patience: bool = True  # False: `patience` does not stop the root (it trains to root_success or root_steps)
     node_eval_every: int = 5  # PPO updates between those checks
@@ -239,6 +240,25 @@ def robot_success(cls, min_distance: float = 1.0) -> Callable[[np.ndarray, bool]
     return success
 
 
+def robot_recovered(cls, min_distance: float = 1.0) -> Callable[[np.ndarray, bool], bool]:
+    """Success of a node's check from rho_k (Task.check_success), for robots: the episode ends
+    with the torso inside the root's bounds, it has stayed inside since it last entered them,
+    and it moved forward at least `min_distance` m in that last stretch. Unlike
+    `robot_success` a fall before that stretch is allowed: a rho_k that starts upright
+    (a backward lean) is solved by a child that falls, gets up and relays, and that is the
+    skill the chain needs from supine (walker, session 8: the 2-node graph that succeeds 100 %
+    from supine had a node 1 at 44 % strict, 94 % by this test, from rho_1)."""
+    distance = robot_forward_distance(cls)
+
+    def recovered(obs: np.ndarray, failed: bool) -> bool:
+        up = robot_up(cls, obs)
+        if failed or not up[-1]:
+            return False
+        last = len(up) - int(np.argmax(~up[::-1])) if not up.all() else 0  # start of the final stretch up
+        return distance(obs[last:]) >= min_distance
+    return recovered
+
+
 def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
     """A PlanarRobot task: rho = the named start `start` with small noise, rho_0 = standing
     with wider noise (the root's simpler task), states [x, y, theta, q, x_dot, y_dot,
@@ -300,8 +320,10 @@ TASKS: dict[str, Callable[[], Task]] = {
     "walker-push": lambda: robot_task("walker-push", "RelayWalker2D-v0", envs.Walker2D, "pushed", success_target=0.9),
     # gamma 0.998 (V looks ~4 s ahead, not ~1 s): a walker falls seconds after a hand-over that
     # V_0 at 0.99 called good; from supine 16 % at 0.99, 51 % at 0.995, 100 % at 0.998 (README)
+    # check_success: a node's check from rho_k allows a fall before it gets up and walks (see
+    # robot_recovered); strict checks kept "stay balanced" policies that cannot get up (README)
     "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7,
-                                 ppo=PPOConfig(gamma=0.998)),
+                                 ppo=PPOConfig(gamma=0.998), check_success=robot_recovered(envs.Walker2D)),
     "humanoid": humanoid_task,
 }
 
@@ -795,6 +817,15 @@ class StartFrom(gym.Wrapper):
 # ---------------------------------------------------------------------------------------
 # Alg. 1 LearnRelayNetworks
 # ---------------------------------------------------------------------------------------
+def check_rate(task: Task, ro: Rollouts) -> float:
+    """The success rate of a node's check (its chain from rho_k): task.check_success on each
+    episode, or task.success (ro.success) when the task sets none. Alg. 1's line-10 check from
+    rho and every reported result use task.success."""
+    if task.check_success is None:
+        return float(ro.success.mean())
+    return float(np.mean([task.check_success(o, bool(f)) for o, f in zip(ro.obs, ro.failed)]))
+
+
 def node_seed(seed: int, k: int) -> int:
     """Every node has its own seed, so a resumed run trains exactly what it would have."""
     return seed * 1000 + 17 * k + 1
@@ -854,7 +885,7 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
             return False
         starts = task.sample_states(node.mu, node.sigma, task.node_eval_episodes, eval_rng)
         ro = execute(task, graph, starts, seed + 2, start_node=k, env_kwargs=env_kwargs)  # in its own physics
-        rate = ro.success.mean()
+        rate = check_rate(task, ro)
         bar = task.root_success if parent is None and task.root_success is not None else task.node_success
         streak[0] = streak[0] + 1 if rate >= bar else 0
         log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%" + _handover_calibration(task, graph, k, ro))

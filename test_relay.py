@@ -875,6 +875,37 @@ def test_robot_success_needs_getting_up_not_falling_and_moving_forward():
     assert task.time_up(passes) == pytest.approx(501 * dt)
 
 
+def test_a_nodes_check_may_allow_a_fall_before_the_robot_gets_up_and_walks():
+    cls = envs.Walker2D
+    strict, recovered = relay.robot_success(cls), relay.robot_recovered(cls)
+    T, i_xdot = 1001, len(cls.links) + 1
+    obs = np.zeros((T, 17))
+    obs[:, 0], obs[:, i_xdot] = 1.2, 1.0  # a start already up (a lean), upright all along at 1 m/s
+    assert strict(obs, False) and recovered(obs, False) and not recovered(obs, True)
+    falls_gets_up = obs.copy()
+    falls_gets_up[100:500, 0] = 0.2  # falls at 0.8 s, lies, is up again from 4 s on and walks 4 m
+    assert not strict(falls_gets_up, False) and recovered(falls_gets_up, False)
+    stays_down = obs.copy()
+    stays_down[100:, 0] = 0.2
+    assert not strict(stays_down, False) and not recovered(stays_down, False)
+    up_late = falls_gets_up.copy()
+    up_late[:900, 0] = 0.2  # up only for the last 0.8 s: 0.8 m
+    assert not recovered(up_late, False)
+    assert relay.TASKS["walker"]().check_success is not None and relay.TASKS["hopper"]().check_success is None
+
+
+def test_a_nodes_checks_use_the_tasks_check_success():
+    # task.success never holds: without check_success the node trains to its budget; with a
+    # check that always holds it is done after two checks (its bar, twice in a row)
+    samples = {}
+    for check in (None, lambda obs, failed: True):
+        task = small_task(success=lambda obs, failed: False, check_success=check, node_eval_every=1,
+                          root_steps=128 * 6, node_success=0.5)
+        samples[check is None] = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0,
+                                                  log=lambda *_: None).samples
+    assert samples[True] == 128 * 6 and samples[False] == 128 * 2
+
+
 def test_cli_renders_the_graph_with_the_node_in_control(tmp_path):
     pytest.importorskip("pygame")
     PIL = pytest.importorskip("PIL.Image")
