@@ -254,7 +254,8 @@ def robot_recovered(cls, min_distance: float = 1.0) -> Callable[[np.ndarray, boo
         up = robot_up(cls, obs)
         if failed or not up[-1]:
             return False
-        last = len(up) - int(np.argmax(~up[::-1])) if not up.all() else 0  # start of the final stretch up
+        down = np.flatnonzero(~up)
+        last = int(down[-1]) + 1 if len(down) else 0  # start of the final stretch up
         return distance(obs[last:]) >= min_distance
     return recovered
 
