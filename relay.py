@@ -117,6 +117,7 @@ class Task:
     patience: int | None = None  # also stop a node after this many checks without a better chain success (from min_steps on)
     confusion_episodes: int = 0  # > 0: record Fig. 3c/d confusion matrices for every node (extra rollouts)
     trust_z: float | None = None  # zones and Eq. 3 (solve_eq3) hold only states within this many std of the node's data
+    step_z: float | None = None  # our addition: Eq. 3's mu_rho_{k+1} within this many std of rho_k (see step_constraint)
     handover_regression: bool = False  # our addition: refit V_parent on the child's hand-over states at every check
     distance: Callable[[np.ndarray], float] | None = None  # forward distance of an episode (T+1, obs_dim), reported
     time_up: Callable[[np.ndarray], float] | None = None  # longest time on its feet in an episode (T+1, obs_dim), reported
@@ -323,8 +324,10 @@ TASKS: dict[str, Callable[[], Task]] = {
     # V_0 at 0.99 called good; from supine 16 % at 0.99, 51 % at 0.995, 100 % at 0.998 (README)
     # check_success: a node's check from rho_k allows a fall before it gets up and walks (see
     # robot_recovered); strict checks kept "stay balanced" policies that cannot get up (README)
+    # step_z: rho_1 at most 3 std from rho_0; further (steep leans) node 1 never got up (README)
     "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7,
-                                 ppo=PPOConfig(gamma=0.998), check_success=robot_recovered(envs.Walker2D)),
+                                 ppo=PPOConfig(gamma=0.998), check_success=robot_recovered(envs.Walker2D),
+                                 step_z=3.0),
     "humanoid": humanoid_task,
 }
 
@@ -739,6 +742,24 @@ def trust_constraint(task: Task, node: Node) -> Callable | None:
     return constraint
 
 
+def step_constraint(task: Task, node: Node) -> Callable | None:
+    """Our bound on Eq. 3's step (None without task.step_z): mu_rho_{k+1} lies within step_z
+    std of node k's own start distribution rho_k, ||(s - mu_k) / sigma_k||_2 <= step_z over the
+    entries with sigma_k > 0 (task.difference wraps angles), as C(s) = step_z^2 - that^2 >= 0.
+    Eq. 3 alone goes as far as V_k allows: walker roots whose V rated steep backward leans as
+    good put rho_1 3.8-5.7 std from rho_0, and node 1 never learned to get the walker up from
+    there; rho_1 2.5-3.0 std away gave 87-100 % graphs with 2 nodes (session 8, README)."""
+    if task.step_z is None:
+        return None
+    mu = torch.as_tensor(node.mu, dtype=torch.float64)
+    inv = torch.as_tensor(np.divide(1.0, node.sigma, out=np.zeros(len(node.sigma)), where=node.sigma > 0))
+
+    def constraint(s, xp=torch):
+        z = task.difference(s, mu, xp) * inv
+        return (task.step_z ** 2 - (z ** 2).sum())[None]
+    return constraint
+
+
 def solve_eq3(task: Task, node: Node) -> tuple[np.ndarray, dict]:
     """Alg. 1 line 12: mu_rho_{k+1} by Eq. 3 over node k's good zone, searched from
     `eq3_starts`, under the task's C(s) and state box.
@@ -747,21 +768,26 @@ def solve_eq3(task: Task, node: Node) -> tuple[np.ndarray, dict]:
     the answer must also pass the zone's trust test. Without it, V_0 of a walker root
     trained standing rated lying flat (y 11.9 std, theta 11.5 std from its data) at
     V-bar_0, and Eq. 3 put rho_1 there, where the root's zone never holds a state (walker
-    seed 2, session 7). We solve with C(s) first and again with the trust test added
-    (`trust_constraint`) only when that answer fails it: a constraint the argmin already
-    meets leaves it where it is, and the first solve keeps every result measured before
-    (SLSQP's path with extra inactive constraints differs in the last bits)."""
+    seed 2, session 7). With task.step_z the answer must also be a bounded step from rho_k
+    (`step_constraint`). We solve with C(s) first and again with these tests added
+    (`trust_constraint`, `step_constraint`) only when that answer fails one: constraints the
+    argmin already meets leave it where it is, and the first solve keeps every result
+    measured before (SLSQP's path with extra inactive constraints differs in the last bits)."""
     solve = functools.partial(next_mu_rho, value_of_state(task, node), node.v_bar, eq3_starts(task, node),
                               task.mu_rho, node.w, bounds=list(zip(task.state_low, task.state_high)),
                               difference=task.difference)
     mu, info = solve(constraint=task.constraint)
-    trust = trust_constraint(task, node)
-    resolved = trust is not None and float(trust(torch.as_tensor(mu)).min()) < 0.0
-    if resolved:
-        def both(s, xp=torch):
-            return trust(s, xp) if task.constraint is None else torch.cat([task.constraint(s, xp), trust(s, xp)])
-        mu, info = solve(constraint=both)
-    info["trust_resolved"] = resolved
+    extra = {name: c for name, c in (("trust", trust_constraint(task, node)), ("step", step_constraint(task, node)))
+             if c is not None}
+    failed = [name for name, c in extra.items() if float(c(torch.as_tensor(mu)).min()) < 0.0]
+    if failed:
+        parts = ([task.constraint] if task.constraint is not None else []) + list(extra.values())
+
+        def all_of(s, xp=torch):
+            return torch.cat([c(s, xp) for c in parts])
+        mu, info = solve(constraint=all_of)
+    info["trust_resolved"] = "trust" in failed
+    info["step_resolved"] = "step" in failed
     return mu, info
 
 
@@ -1127,7 +1153,8 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
             log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{len(graph)} = {np.round(mu, 3).tolist()}  V_{k} = {info['v']:.1f} "
                 f"(V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}"
                 + (f" (re-solved inside the zone's trust region, trust_z {task.trust_z:g})"
-                   if info["trust_resolved"] else ""))
+                   if info["trust_resolved"] else "")
+                + (f" (re-solved within step_z {task.step_z:g} std of rho_{k})" if info["step_resolved"] else ""))
             label = None if chains is None else f"chain {i} node {len(graph)}"
             near = nearest_node(task, graph, mu, task.sigma_node, i) if chains is not None else None
             if near is not None:

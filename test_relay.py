@@ -249,6 +249,30 @@ def test_eq3_stays_inside_the_zones_trust_region():
     assert not info["trust_resolved"] and same.tobytes() == plain.tobytes()
 
 
+def test_eq3_step_stays_within_step_z_std_of_rho_k():
+    # the same V as above: the plain answer hangs (theta = pi) with x at the zone's edge -0.3,
+    # ||(s - mu_0) / sigma_0|| = ||(-1, pi / 0.8, 0, 0)|| = 4.05 std from the root's rho_0.
+    # With step_z 2 solve_eq3 re-solves, and the answer is the best point on that sphere:
+    # still in the zone, no velocity (it would only spend the step), theta part-way to pi.
+    task = relay.cartpole_task()
+    node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=0), t0=True, w=1.0)
+    V = relay.value_of_state(task, node)
+    node.v_bar = float(V(torch.tensor([-0.3, math.pi, 0.0, 0.0], dtype=torch.float64)).detach())
+    plain, _ = relay.solve_eq3(task, node)
+    step = lambda s: float(np.linalg.norm(task.difference(s, node.mu) / node.sigma))
+    assert step(plain) == pytest.approx(math.hypot(1.0, math.pi / 0.8), abs=1e-3)
+    task.step_z = 2.0
+    mu, info = relay.solve_eq3(task, node)
+    assert info["step_resolved"] and not info["trust_resolved"] and info["success"]
+    assert step(mu) == pytest.approx(2.0, abs=1e-4)
+    assert float(relay.step_constraint(task, node)(torch.as_tensor(mu))[0]) >= -1e-6
+    assert float(V(torch.as_tensor(mu)).detach()) >= node.v_bar - 1e-6
+    assert 0.5 < mu[1] < math.pi - 0.5 and np.allclose(mu[2:], 0.0, atol=1e-4)
+    task.step_z = 5.0  # the plain answer is within the bound: kept as it is, to the bit
+    same, info = relay.solve_eq3(task, node)
+    assert not info["step_resolved"] and same.tobytes() == plain.tobytes()
+
+
 def test_appendix_d_w_balances_the_two_terms():
     v_good, mu_k, mu_rho = np.array([100.0, 300.0]), np.zeros(2), np.array([3.0, 4.0])
     w = relay.appendix_d_w(v_good, mu_k, mu_rho)
