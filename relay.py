@@ -694,15 +694,25 @@ def next_mu_rho(V: Callable[[torch.Tensor], torch.Tensor], v_bar: float, x0: np.
     mu_t = torch.as_tensor(mu_rho, dtype=torch.float64)
     difference = difference or (lambda a, b, xp: a - b)
 
-    def with_grad(fn):
+    def with_grad(fn):  # x -> (fn(x), its gradient or Jacobian), the last answer cached
+        last = {}           # (SLSQP asks for a constraint's value and Jacobian at the same x)
+
         def f(x):
+            key = np.asarray(x, float).tobytes()
+            if key in last:
+                return last[key]
             s = torch.tensor(x, dtype=torch.float64, requires_grad=True)
             y = fn(s)
             if y.ndim == 0:
                 (g,) = torch.autograd.grad(y, s)
-                return float(y.detach()), g.numpy()
-            jac = torch.stack([torch.autograd.grad(y[i], s, retain_graph=True)[0] for i in range(len(y))])
-            return y.detach().numpy(), jac.numpy()
+                out = float(y.detach()), g.numpy()
+            else:  # all rows in one batched backward pass (the same numbers as row by row)
+                (jac,) = torch.autograd.grad(y, s, grad_outputs=torch.eye(len(y), dtype=y.dtype),
+                                             is_grads_batched=True)
+                out = y.detach().numpy(), jac.numpy()
+            last.clear()
+            last[key] = out
+            return out
         return f
 
     objective = with_grad(lambda s: (V(s) + w * (difference(s, mu_t, torch) ** 2).sum()) / scale)
