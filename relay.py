@@ -324,10 +324,9 @@ TASKS: dict[str, Callable[[], Task]] = {
     # V_0 at 0.99 called good; from supine 16 % at 0.99, 51 % at 0.995, 100 % at 0.998 (README)
     # check_success: a node's check from rho_k allows a fall before it gets up and walks (see
     # robot_recovered); strict checks kept "stay balanced" policies that cannot get up (README)
-    # step_z: rho_1 at most 3 std from rho_0; further (steep leans) node 1 never got up (README)
+    # step_z 3 (rho_1 at most 3 std from rho_0) was tried on seeds 2-8 and rejected (README)
     "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7,
-                                 ppo=PPOConfig(gamma=0.998), check_success=robot_recovered(envs.Walker2D),
-                                 step_z=3.0),
+                                 ppo=PPOConfig(gamma=0.998), check_success=robot_recovered(envs.Walker2D)),
     "humanoid": humanoid_task,
 }
 
@@ -758,7 +757,8 @@ def step_constraint(task: Task, node: Node) -> Callable | None:
     entries with sigma_k > 0 (task.difference wraps angles), as C(s) = step_z^2 - that^2 >= 0.
     Eq. 3 alone goes as far as V_k allows: walker roots whose V rated steep backward leans as
     good put rho_1 3.8-5.7 std from rho_0, and node 1 never learned to get the walker up from
-    there; rho_1 2.5-3.0 std away gave 87-100 % graphs with 2 nodes (session 8, README)."""
+    there; rho_1 2.5-3.0 std away gave 87-100 % graphs with 2 nodes (session 8). step_z 3 on
+    the walker (session 9, seeds 2-8) did not make it better, so no task sets it (README)."""
     if task.step_z is None:
         return None
     mu = torch.as_tensor(node.mu, dtype=torch.float64)
