@@ -132,6 +132,7 @@ class Task:
     direction: Callable[[np.ndarray], str] | None = None  # which way an episode (T+1, obs_dim) went, per chain
     keep_best: bool = True  # our addition: Alg. 1 (auto mode, one chain) hands out the best graph it checked
     graph_patience: int | None = 2  # our addition: Alg. 1 stops after this many nodes in a row left it worse than its best
+    node_tries: int = 1  # our addition: a node k >= 1 that ends not done is trained again from a fresh policy, up to this many tries
 
     def sample_states(self, mu, sigma, n: int, rng: np.random.Generator) -> np.ndarray:
         """n states from N(mu, diag(sigma^2)), clipped to the state box (and made physically
@@ -325,8 +326,10 @@ TASKS: dict[str, Callable[[], Task]] = {
     # check_success: a node's check from rho_k allows a fall before it gets up and walks (see
     # robot_recovered); strict checks kept "stay balanced" policies that cannot get up (README)
     # step_z 3 (rho_1 at most 3 std from rho_0) was tried on seeds 2-8 and rejected (README)
+    # node_tries 3: whether node 1's PPO finds the hand-over at all varies from seed to seed (README)
     "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7,
-                                 ppo=PPOConfig(gamma=0.998), check_success=robot_recovered(envs.Walker2D)),
+                                 ppo=PPOConfig(gamma=0.998), check_success=robot_recovered(envs.Walker2D),
+                                 node_tries=3),
     "humanoid": humanoid_task,
 }
 
@@ -351,6 +354,9 @@ class Node:
     chain: int = 0  # Alg. 2: the chain i this node (or edge) was trained in
     edge_of: int | None = None  # Alg. 2 merge: this entry is a second edge of node edge_of (starts from its rho)
     check: float | None = None  # Alg. 1 line 10: success from rho of the graph (chain) ending at this node
+    done: bool | None = None  # its checks from rho_k reached the bar twice in a row (else: budget or patience ended it)
+    node_check: float | None = None  # the check from rho_k of the policy it kept (None: never checked)
+    tries: int = 1  # PolicySearch runs it took (Task.node_tries); samples and seconds count them all
 
 
 def _uses_t0(node: Node) -> bool:
@@ -952,6 +958,8 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
         log(f"[{label}] not done; keeping the policy of update {best['update']} (chain success "
             f"{100 * best['rate']:.1f}% vs {100 * best['last']:.1f}% at the end)")
     node.samples = ppo.samples
+    node.done = streak[0] >= 2
+    node.node_check = None if best["state"] is None else best["last"] if node.done else best["rate"]
     # "additional regression on the value function" (paper, Analyses): fit V_k to the
     # returns of the final deterministic policy under T_k, which is what execution runs.
     rng = np.random.default_rng(seed + 3)
@@ -969,6 +977,54 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
     node.seconds = time.perf_counter() - t0
     log(f"[{label}] done: {node.samples:,d} samples, {node.seconds:.0f} s; value regression mse {before:.3g} -> "
         f"{after:.3g}; Alg. 3: R-bar {th['R_bar']:.1f}, {th['good'].mean() * 100:.0f}% good, V-bar {node.v_bar:.1f}")
+    return node
+
+
+TRY_SEED = 500_009  # try r of a node trains with seed + r * TRY_SEED (try 0: the node's own seed)
+
+
+def train_node_tries(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray, parent: int | None,
+                     seed: int, log=print, on_update_for: Callable[[int], Callable | None] | None = None,
+                     **kw) -> Node:
+    """Our addition (Task.node_tries): PolicySearch (Alg. 1 line 14) for a node k >= 1, run
+    again from a fresh policy with another seed when it ends not done (its checks from rho_k
+    never reached node_success twice in a row), up to task.node_tries runs in all.
+
+    Why: whether PPO finds the hand-over at all varies from seed to seed (the walker from
+    supine, README). Kept: the first try that is done, else the try with the best check from
+    rho_k (the earlier of equals), with its parent's V as that try's hand-over regression left
+    it (each try starts from the parent as it was before the first). The node's samples and
+    seconds count every try; `on_update_for(spent)` gives each try's on_update, `spent` the
+    samples of the tries before it. The root and task.node_tries = 1 train once, as train_node."""
+    if parent is None or task.node_tries <= 1:
+        return train_node(task, graph, mu, sigma, parent, seed, log,
+                          on_update=None if on_update_for is None else on_update_for(0), **kw)
+    p_agent = graph[parent].agent
+    before = copy.deepcopy(p_agent.state_dict())
+    label = kw.pop("label", None) or f"node {len(graph)}"
+    tries: list[tuple[Node, dict]] = []
+    for r in range(task.node_tries):
+        if r:
+            last = tries[-1][0]
+            log(f"[{label}] not done (its best check from its rho {100 * (last.node_check or 0):.1f}%): try {r + 1} of "
+                f"{task.node_tries} from a fresh policy, seed {seed + r * TRY_SEED}")
+            graph.pop()
+            p_agent.load_state_dict(before)
+        spent = sum(n.samples for n, _ in tries)
+        node = train_node(task, graph, mu, sigma, parent, seed + r * TRY_SEED, log, label=label,
+                          on_update=None if on_update_for is None else on_update_for(spent), **kw)
+        tries.append((node, copy.deepcopy(p_agent.state_dict())))
+        if node.done:
+            break
+    r = max(range(len(tries)), key=lambda r: (bool(tries[r][0].done), tries[r][0].node_check or -1.0, -r))
+    node, state = tries[r]
+    graph[-1] = node
+    p_agent.load_state_dict(state)
+    node.samples, node.seconds = sum(n.samples for n, _ in tries), sum(n.seconds for n, _ in tries)
+    node.tries = len(tries)
+    if len(tries) > 1:
+        log(f"[{label}] keeping try {r + 1} of {len(tries)} (check from its rho {100 * (node.node_check or 0):.1f}%, "
+            f"{'done' if node.done else 'not done'}); {node.samples:,d} samples in all")
     return node
 
 
@@ -1085,8 +1141,8 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
     record a testing curve while training. `max_nodes`: per chain."""
     mode = mode or task.mode
 
-    def watch():
-        return None if curve is None else curve.watch(graph, sum(n.samples for n in graph))
+    def watch(spent: int = 0):  # spent: samples of this node's earlier tries (Task.node_tries)
+        return None if curve is None else curve.watch(graph, sum(n.samples for n in graph) + spent)
     if mode not in ("auto", "manual"):
         raise RelayError(f"mode must be 'auto' or 'manual', got {mode!r}")
     if mode == "manual" and not task.subtasks:
@@ -1173,13 +1229,13 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
             if merge and near is not None and near[1] < task.merge_epsilon:
                 # Alg. 2 lines 16-21: train from N~'s rho, relaying to N_k: a second edge of N~
                 j = near[0]
-                train_node(task, graph, graph[j].mu, graph[j].sigma, k, node_seed(seed, len(graph)), log,
-                           label=f"chain {i} merge edge {j}->{k}", on_update=watch())
+                train_node_tries(task, graph, graph[j].mu, graph[j].sigma, k, node_seed(seed, len(graph)), log,
+                                 label=f"chain {i} merge edge {j}->{k}", on_update_for=watch)
                 graph[-1].edge_of = j
                 log(f"Alg. 2: chain {i} merged into node {j} (node {j} now hands over to {graph[j].parent} or {k})")
             else:  # lines 11, 13-17: train pi_{k+1} on Eq. 4 under T_{k+1}, threshold, add node and edge
-                train_node(task, graph, mu, task.sigma_node, k, node_seed(seed, len(graph)), log, label=label,
-                           on_update=watch())
+                train_node_tries(task, graph, mu, task.sigma_node, k, node_seed(seed, len(graph)), log, label=label,
+                                 on_update_for=watch)
             chain.append(finished(i))
     if keep_best and graph:
         size = best_graph_size([n.check for n in graph])
@@ -1329,7 +1385,8 @@ def save_graph(task: Task, graph: list[Node], out: Path, seed: int, name: str = 
         nodes.append({"mu": n.mu.tolist(), "sigma": n.sigma.tolist(), "parent": n.parent, "v_bar": n.v_bar, "w": n.w,
                       "samples": n.samples, "seconds": n.seconds, "t0": n.t0, "file": f"node_{k}.pt",
                       "zone": None if n.zone is None else n.zone.tolist(), "env_kwargs": n.env_kwargs,
-                      "confusion": n.confusion, "chain": n.chain, "edge_of": n.edge_of, "check": n.check})
+                      "confusion": n.confusion, "chain": n.chain, "edge_of": n.edge_of, "check": n.check,
+                      "done": n.done, "node_check": n.node_check, "tries": n.tries})
     meta = {"task": task.name, "seed": seed, "mode": mode, "state_dim": len(task.mu_rho), "nodes": nodes}
     if merge is not None:  # Alg. 2: merged (Gamma) or not (Gamma')
         meta["merge"] = merge
@@ -1364,7 +1421,9 @@ def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "grap
                         None if m.get("zone") is None else np.array(m["zone"], float).reshape(-1, len(m["mu"])),
                         dict(m.get("env_kwargs") or {}), m.get("confusion"), int(m.get("chain", 0)),
                         None if m.get("edge_of") is None else int(m["edge_of"]),
-                        None if m.get("check") is None else float(m["check"]))
+                        None if m.get("check") is None else float(m["check"]),
+                        m.get("done"), None if m.get("node_check") is None else float(m["node_check"]),
+                        int(m.get("tries", 1)))
         except (KeyError, TypeError, ValueError) as e:
             raise RelayError(f"{path}: corrupt node entry ({type(e).__name__}: {e})") from None
         try:

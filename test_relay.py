@@ -2,6 +2,7 @@
 
 Tiny budgets, seeded, no wall-clock asserts. Run: pytest
 """
+import copy
 import json
 import math
 import subprocess
@@ -1383,3 +1384,27 @@ def test_robot_chain_roots_lean_back_then_forward_and_sample_valid_states(name):
     assert mu0[2] > task.mu_rho0[2] > mu1[2]  # torso pitch: back, then forward
     s = task.sample_states(mu0, sigma0, 16, np.random.default_rng(0))
     assert task.constraint(s).min() > -1e-9
+
+
+def test_a_node_that_is_not_done_is_trained_again_from_its_parent_as_it_was():
+    task = small_task(success=lambda obs, failed: False, handover_regression=True, node_eval_every=1,
+                      node_steps=256, node_tries=3)
+    root = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
+    mu = task.mu_rho0 + 0.3
+    single = [copy.deepcopy(root)]  # reference: one plain PolicySearch run from the same parent
+    relay.train_node(task, single, mu, task.sigma_node, 0, seed=5, log=lambda *_: None)
+    graph, lines = [copy.deepcopy(root)], []
+    node = relay.train_node_tries(task, graph, mu, task.sigma_node, 0, seed=5, log=lines.append)
+    assert len(graph) == 2 and graph[1] is node and node.tries == 3 and not node.done
+    assert node.samples == 3 * single[1].samples  # every try counts
+    assert sum("from a fresh policy" in l for l in lines) == 2
+    # every check was 0 %: the first try is kept, with V_0 as its hand-over regression left it
+    for a, b in zip(single[1].agent.parameters(), node.agent.parameters()):
+        torch.testing.assert_close(a, b)
+    for a, b in zip(single[0].agent.v.parameters(), graph[0].agent.v.parameters()):
+        torch.testing.assert_close(a, b)
+    task = small_task(success=lambda obs, failed: True, node_success=0.5, node_eval_every=1, node_steps=256,
+                      node_tries=3)  # done at the first try: one run, as train_node
+    graph = [copy.deepcopy(root)]
+    node = relay.train_node_tries(task, graph, mu, task.sigma_node, 0, seed=5, log=lambda *_: None)
+    assert node.done and node.tries == 1 and node.samples == 256 and len(graph) == 2
