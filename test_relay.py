@@ -1386,7 +1386,7 @@ def test_robot_chain_roots_lean_back_then_forward_and_sample_valid_states(name):
     assert task.constraint(s).min() > -1e-9
 
 
-def test_a_node_that_is_not_done_is_trained_again_from_its_parent_as_it_was():
+def test_a_node_that_is_not_done_is_trained_again_from_its_parent_as_it_was(tmp_path):
     task = small_task(success=lambda obs, failed: False, handover_regression=True, node_eval_every=1,
                       node_steps=256, node_tries=3)
     root = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
@@ -1403,6 +1403,9 @@ def test_a_node_that_is_not_done_is_trained_again_from_its_parent_as_it_was():
         torch.testing.assert_close(a, b)
     for a, b in zip(single[0].agent.v.parameters(), graph[0].agent.v.parameters()):
         torch.testing.assert_close(a, b)
+    relay.save_graph(task, graph, tmp_path, seed=0)  # graph.json records the tries
+    loaded = relay.load_graph(task, tmp_path, seed=0)[1]
+    assert (loaded.tries, loaded.done, loaded.node_check, loaded.samples) == (3, False, 0.0, node.samples)
     task = small_task(success=lambda obs, failed: True, node_success=0.5, node_eval_every=1, node_steps=256,
                       node_tries=3)  # done at the first try: one run, as train_node
     graph = [copy.deepcopy(root)]
