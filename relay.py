@@ -1016,7 +1016,7 @@ def train_node_tries(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.nd
         tries.append((node, copy.deepcopy(p_agent.state_dict())))
         if node.done:
             break
-    r = max(range(len(tries)), key=lambda r: (bool(tries[r][0].done), tries[r][0].node_check or -1.0, -r))
+    r = max(range(len(tries)), key=lambda r: (bool(tries[r][0].done), -1.0 if tries[r][0].node_check is None else tries[r][0].node_check, -r))
     node, state = tries[r]
     graph[-1] = node
     p_agent.load_state_dict(state)
