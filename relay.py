@@ -132,7 +132,7 @@ class Task:
     direction: Callable[[np.ndarray], str] | None = None  # which way an episode (T+1, obs_dim) went, per chain
     keep_best: bool = True  # our addition: Alg. 1 (auto mode, one chain) hands out the best graph it checked
     graph_patience: int | None = 2  # our addition: Alg. 1 stops after this many nodes in a row left it worse than its best
-    node_tries: int = 1  # our addition: a node k >= 1 that ends not done is trained again from a fresh policy, up to this many tries
+    node_tries: int = 1  # our addition: a node k >= 1 that ends not done is retrained afresh, up to this many runs
 
     def sample_states(self, mu, sigma, n: int, rng: np.random.Generator) -> np.ndarray:
         """n states from N(mu, diag(sigma^2)), clipped to the state box (and made physically
@@ -1016,7 +1016,10 @@ def train_node_tries(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.nd
         tries.append((node, copy.deepcopy(p_agent.state_dict())))
         if node.done:
             break
-    r = max(range(len(tries)), key=lambda r: (bool(tries[r][0].done), -1.0 if tries[r][0].node_check is None else tries[r][0].node_check, -r))
+    def rank(r):  # done first, then the best check from rho_k (never checked: lowest), then the earlier
+        n = tries[r][0]
+        return bool(n.done), -1.0 if n.node_check is None else n.node_check, -r
+    r = max(range(len(tries)), key=rank)
     node, state = tries[r]
     graph[-1] = node
     p_agent.load_state_dict(state)
