@@ -1393,9 +1393,18 @@ def test_a_node_that_is_not_done_is_trained_again_from_its_parent_as_it_was(tmp_
     mu = task.mu_rho0 + 0.3
     single = [copy.deepcopy(root)]  # reference: one plain PolicySearch run from the same parent
     relay.train_node(task, single, mu, task.sigma_node, 0, seed=5, log=lambda *_: None)
-    graph, lines = [copy.deepcopy(root)], []
-    node = relay.train_node_tries(task, graph, mu, task.sigma_node, 0, seed=5, log=lines.append)
+    graph, lines, starts = [copy.deepcopy(root)], [], []
+
+    def on_update_for(spent):  # called as each try begins: V_0 must be the root's as it was before try 1
+        starts.append((spent, [p.detach().clone() for p in graph[0].agent.v.parameters()]))
+        return None
+    node = relay.train_node_tries(task, graph, mu, task.sigma_node, 0, seed=5, log=lines.append,
+                                  on_update_for=on_update_for)
     assert len(graph) == 2 and graph[1] is node and node.tries == 3 and not node.done
+    assert [spent for spent, _ in starts] == [0, single[1].samples, 2 * single[1].samples]
+    for _, v0 in starts:
+        for a, b in zip(v0, root.agent.v.parameters()):
+            torch.testing.assert_close(a, b)  # each try's hand-over regression starts from the same V_0
     assert node.samples == 3 * single[1].samples  # every try counts
     assert sum("from a fresh policy" in l for l in lines) == 2
     # every check was 0 %: the first try is kept, with V_0 as its hand-over regression left it
