@@ -224,21 +224,30 @@ def robot_time_up(cls) -> Callable[[np.ndarray], float]:
     return time_up
 
 
-def robot_success(cls, min_distance: float = 1.0) -> Callable[[np.ndarray, bool], bool]:
+def robot_success(cls, min_distance: float = 1.0, settle: float = 0.0) -> Callable[[np.ndarray, bool], bool]:
     """Success of the getting-up and push tasks: the torso gets inside the root's bounds
     (height above cls.root_height[0], |theta| < cls.root_angle), never leaves them again
     (it does not fall), the episode runs to the time limit, and the torso moves forward at
-    least `min_distance` m from the moment it was up."""
+    least `min_distance` m from the moment it was up.
+
+    `settle` (s, our addition, the walker from supine): the moment the robot is up is the
+    start of its first stretch inside the bounds that lasts at least `settle` s (or runs to
+    the episode's end). A get-up whose swing passes through the bounds for less than that
+    and out again, before the torso is upright for good, is not yet up, so that pass is not
+    a fall; leaving the bounds after a stretch that long is. 0: the first touch (strict)."""
     distance = robot_forward_distance(cls)
+    n_settle = int(round(settle / cls.dt))
 
     def success(obs: np.ndarray, failed: bool) -> bool:
         if failed:
             return False
         up = robot_up(cls, obs)
-        if not up.any():
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], up.astype(int), [0]])))
+        stretches = [(a, b) for a, b in zip(edges[::2], edges[1::2]) if b - a >= n_settle or b == len(up)]
+        if not stretches:
             return False
-        after = obs[int(np.argmax(up)):]
-        return bool(up[int(np.argmax(up)):].all()) and distance(after) >= min_distance
+        i = int(stretches[0][0])  # the moment it was up
+        return bool(up[i:].all()) and distance(obs[i:]) >= min_distance
     return success
 
 
@@ -327,9 +336,11 @@ TASKS: dict[str, Callable[[], Task]] = {
     # robot_recovered); strict checks kept "stay balanced" policies that cannot get up (README)
     # step_z 3 (rho_1 at most 3 std from rho_0) was tried on seeds 2-8 and rejected (README)
     # node_tries 3: whether node 1's PPO finds the hand-over at all varies from seed to seed (README)
+    # settle 0.2 s: a get-up's swing that passes through the root's bounds for under 0.2 s (all
+    # under node 1, before the hand-over) is not yet up, so leaving them then is no fall (README)
     "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7,
                                  ppo=PPOConfig(gamma=0.998), check_success=robot_recovered(envs.Walker2D),
-                                 node_tries=3),
+                                 node_tries=3, success=robot_success(envs.Walker2D, settle=0.2)),
     "humanoid": humanoid_task,
 }
 

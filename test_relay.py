@@ -919,6 +919,28 @@ def test_a_nodes_check_may_allow_a_fall_before_the_robot_gets_up_and_walks():
     assert relay.TASKS["walker"]().check_success is not None and relay.TASKS["hopper"]().check_success is None
 
 
+def test_a_get_up_is_up_once_the_torso_stays_in_the_bounds_for_settle_seconds():
+    cls = envs.Walker2D
+    strict, settled = relay.robot_success(cls), relay.robot_success(cls, settle=0.2)
+    T, i_xdot, n = 1001, len(cls.links) + 1, round(0.2 / cls.dt)
+    lying = np.zeros((T, 17))
+    lying[:, 0], lying[:, i_xdot] = 0.2, 1.0
+    up_for_good = lying.copy()
+    up_for_good[300:, 0] = 1.2  # gets up at 2.4 s and walks 5.6 m
+    assert strict(up_for_good, False) and settled(up_for_good, False) and not settled(up_for_good, True)
+    swing = up_for_good.copy()
+    swing[200:200 + n - 1, 0] = 1.2  # the swing passes through the bounds for just under 0.2 s first
+    assert not strict(swing, False) and settled(swing, False)
+    tilted = up_for_good.copy()
+    tilted[250:300, 0], tilted[260:270, 1] = 1.2, 1.3  # or is high, then pitched beyond the bound briefly
+    assert not strict(tilted, False) and settled(tilted, False)
+    stood_fell = up_for_good.copy()
+    stood_fell[200:200 + n, 0] = 1.2  # stood 0.2 s, fell, got up again: a fall
+    assert not strict(stood_fell, False) and not settled(stood_fell, False)
+    assert not settled(lying, False)
+    assert relay.TASKS["walker"]().success(swing, False) and not relay.TASKS["walker-push"]().success(swing, False)
+
+
 def test_a_nodes_checks_use_the_tasks_check_success():
     # task.success never holds: without check_success the node trains to its budget; with a
     # check that always holds it is done after two checks (its bar, twice in a row)

@@ -1,10 +1,13 @@
 """The walker's strict success against what it hides (README, walker from supine, session 10).
 
 Evaluates a finished run's handed-out graph on the 100 evaluation starts that `--evaluate` and
-the summary use (seed + 7) and prints: strict success (the reported one), the node checks'
+the summary use (seed + 7) and prints: the reported success (task.success: up once the torso
+stays inside the root's bounds for 0.2 s, session 11), the strict first-touch success (sessions
+4-10: the first moment inside the bounds is "up"), the node checks'
 success (`relay.robot_recovered`: ends up and walking, falls before that allowed), the strict
 success with dips out of the root's bounds of at most 0.2 s after the torso first got in
-allowed, and the first episodes' stretches down (d) and up (U) in seconds.
+allowed, how many of the episodes that only the settle rule counts left the bounds before the
+root (node 0) was in control, and the first episodes' stretches down (d) and up (U) in seconds.
 
     PYTHONPATH=. python benchmark/getup_dips.py runs/walker-t-s5 5      # RUN SEED
 """
@@ -23,6 +26,7 @@ graph, _ = relay.handed_out(task, run)
 ev = relay.evaluate(task, graph, seed + 7)
 cls, dt = envs.Walker2D, envs.Walker2D.dt
 ups = [relay.robot_up(cls, o) for o in ev.obs]
+strict = np.array([relay.robot_success(cls)(o, bool(f)) for o, f in zip(ev.obs, ev.failed)])
 recovered = np.array([task.check_success(o, bool(f)) for o, f in zip(ev.obs, ev.failed)])
 
 
@@ -36,9 +40,15 @@ def longest_dip(up):  # the longest stretch down after the torso first got up (s
     return max([t for u, t in after if not u], default=0.0)
 
 
-dips_ok = ev.success | (recovered & np.array([longest_dip(u) <= 0.2 for u in ups]))
-print(f"{run}: {len(graph)} nodes; strict {100 * ev.success.mean():.0f}%, recovered {100 * recovered.mean():.0f}%, "
+dips_ok = strict | (recovered & np.array([longest_dip(u) <= 0.2 for u in ups]))
+print(f"{run}: {len(graph)} nodes; reported (settle 0.2 s) {100 * ev.success.mean():.0f}%, "
+      f"strict {100 * strict.mean():.0f}%, recovered {100 * recovered.mean():.0f}%, "
       f"strict with dips <= 0.2 s allowed {100 * dips_ok.mean():.0f}%")
+only = np.flatnonzero(ev.success & ~strict)
+before_root = sum(int(np.flatnonzero(~ups[i][int(np.argmax(ups[i])):])[0]) + int(np.argmax(ups[i]))
+                  < int(np.argmax(np.asarray(ev.active[i]) == 0)) for i in only)
+print(f"  {len(only)} episodes count only by the settle rule; in {before_root} of them the torso left the bounds "
+      f"before the root was in control")
 for i in range(min(8, len(ups))):
     desc = " ".join(f"{'U' if u else 'd'}{t:.2f}" for u, t in stretches(ups[i]))
-    print(f"  {'ok ' if ev.success[i] else 'BAD'} {desc[:110]}")
+    print(f"  {'ok ' if strict[i] else 'BAD'} {desc[:110]}")
