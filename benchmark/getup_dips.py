@@ -1,4 +1,4 @@
-"""The walker's strict success against what it hides (README, walker from supine, session 10).
+"""The walker's success rules side by side (README, walker from supine, sessions 10 and 11).
 
 Evaluates a finished run's handed-out graph on the 100 evaluation starts that `--evaluate` and
 the summary use (seed + 7) and prints: the reported success (task.success: up once the torso
