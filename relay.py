@@ -336,8 +336,8 @@ TASKS: dict[str, Callable[[], Task]] = {
     # robot_recovered); strict checks kept "stay balanced" policies that cannot get up (README)
     # step_z 3 (rho_1 at most 3 std from rho_0) was tried on seeds 2-8 and rejected (README)
     # node_tries 3: whether node 1's PPO finds the hand-over at all varies from seed to seed (README)
-    # settle 0.2 s: a get-up's swing that passes through the root's bounds for under 0.2 s (all
-    # under node 1, before the hand-over) is not yet up, so leaving them then is no fall (README)
+    # settle 0.2 s: a get-up's swing that passes through the root's bounds for under 0.2 s (on
+    # seeds 0-12 always under a child, before the root) is not yet up: leaving them then is no fall
     "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7,
                                  ppo=PPOConfig(gamma=0.998), check_success=robot_recovered(envs.Walker2D),
                                  node_tries=3, success=robot_success(envs.Walker2D, settle=0.2)),
