@@ -214,13 +214,19 @@ def robot_forward_distance(cls) -> Callable[[np.ndarray], float]:
     return lambda obs: float(np.sum(obs[1:, i_xdot] * robot_up(cls, obs[1:])) * cls.dt)
 
 
+def up_stretches(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The stretches [start, end) of a (T,) bool array where it holds: (starts, ends)."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], up.astype(int), [0]])))
+    return edges[::2], edges[1::2]
+
+
 def robot_time_up(cls) -> Callable[[np.ndarray], float]:
     """The longest time (s) the torso stays inside the root's bounds without a break in an
     episode (T+1, obs_dim); 0 if never up. (Getting up passes through the bounds briefly, so
     the first stretch up is not the one that counts.)"""
     def time_up(obs: np.ndarray) -> float:
-        edges = np.flatnonzero(np.diff(np.concatenate([[0], robot_up(cls, obs).astype(int), [0]])))
-        return float((edges[1::2] - edges[::2]).max(initial=0) * cls.dt)  # stretches [start, end)
+        starts, ends = up_stretches(robot_up(cls, obs))
+        return float((ends - starts).max(initial=0) * cls.dt)
     return time_up
 
 
@@ -242,11 +248,11 @@ def robot_success(cls, min_distance: float = 1.0, settle: float = 0.0) -> Callab
         if failed:
             return False
         up = robot_up(cls, obs)
-        edges = np.flatnonzero(np.diff(np.concatenate([[0], up.astype(int), [0]])))
-        stretches = [(a, b) for a, b in zip(edges[::2], edges[1::2]) if b - a >= n_settle or b == len(up)]
-        if not stretches:
+        starts, ends = up_stretches(up)
+        settled = starts[(ends - starts >= n_settle) | (ends == len(up))]
+        if not len(settled):
             return False
-        i = int(stretches[0][0])  # the moment it was up
+        i = int(settled[0])  # the moment it was up
         return bool(up[i:].all()) and distance(obs[i:]) >= min_distance
     return success
 
@@ -265,8 +271,7 @@ def robot_recovered(cls, min_distance: float = 1.0) -> Callable[[np.ndarray, boo
         up = robot_up(cls, obs)
         if failed or not up[-1]:
             return False
-        down = np.flatnonzero(~up)
-        last = int(down[-1]) + 1 if len(down) else 0  # start of the final stretch up
+        last = int(up_stretches(up)[0][-1])  # start of the final stretch up
         return distance(obs[last:]) >= min_distance
     return recovered
 
