@@ -31,6 +31,7 @@ import functools
 import json
 import math
 import os
+import shlex
 import shutil
 import sys
 import time
@@ -350,6 +351,30 @@ TASKS: dict[str, Callable[[], Task]] = {
 }
 
 
+def get_task(spec: str) -> Task:
+    """A built-in task by name, or a user's own from FILE.py[:NAME]: NAME (default `task`) is
+    a Task, or a function of no arguments that returns one. RelayError (one line) otherwise."""
+    if spec in TASKS:
+        return TASKS[spec]()
+    file, _, name = spec.partition(":")
+    if not file.endswith(".py"):
+        raise RelayError(f"unknown task {spec!r}: choose from {', '.join(sorted(TASKS))}, or give FILE.py[:NAME]")
+    if not Path(file).is_file():
+        raise RelayError(f"task file {file} does not exist")
+    import importlib.util
+    module_spec = importlib.util.spec_from_file_location(Path(file).stem, file)
+    module = importlib.util.module_from_spec(module_spec)
+    try:
+        module_spec.loader.exec_module(module)
+    except Exception as e:
+        raise RelayError(f"task file {file} does not import: {type(e).__name__}: {e}") from None
+    obj = getattr(module, name or "task", None)
+    task = obj() if callable(obj) and not isinstance(obj, Task) else obj
+    if not isinstance(task, Task):
+        raise RelayError(f"{file} has no Task named {name or 'task'!r} (a relay.Task or a function returning one)")
+    return task
+
+
 # ---------------------------------------------------------------------------------------
 # The graph Gamma: nodes N_k = {rho_k} and their edges {pi_k, V_k, V-bar_k} to the parent
 # ---------------------------------------------------------------------------------------
@@ -373,6 +398,7 @@ class Node:
     done: bool | None = None  # its checks from rho_k reached the bar twice in a row (else: budget or patience ended it)
     node_check: float | None = None  # the check from rho_k of the policy it kept (None: never checked)
     tries: int = 1  # PolicySearch runs it took (Task.node_tries); samples and seconds count them all
+    alg3: dict | None = None  # Alg. 3's labelled starts {"starts", "start_obs", "good", "R_bar"}: V-bar of a refitted V
 
 
 def _uses_t0(node: Node) -> bool:
@@ -422,7 +448,7 @@ class Rollouts:
     discounted: np.ndarray  # (B,) J of the rollout: sum gamma^t r_t (+ alpha gamma^tf g, Eq. 4)
     failed: np.ndarray  # (B,) ended by a failure condition of T (or T_0 for the root)
     handed: np.ndarray  # (B,) ended by a hand-over to the parent (single-node rollouts)
-    success: np.ndarray  # (B,) task.success on the whole episode
+    judge: Callable[[np.ndarray, bool], bool]  # task.success
     lengths: np.ndarray  # (B,)
     start_obs: np.ndarray  # (B, obs_dim)
     obs: list  # per episode (T+1, obs_dim) observations
@@ -430,6 +456,12 @@ class Rollouts:
     rewards: list  # per episode (T,) rewards, relay bonus included
     frames: list | None = None  # per episode [(step, rgb image)] when rendered
     starts: np.ndarray | None = None  # (B, d) the start states
+
+    @functools.cached_property
+    def success(self) -> np.ndarray:
+        """(B,) task.success on each whole episode, judged when first asked for (a node's checks
+        may judge by Task.check_success instead)."""
+        return np.array([self.judge(o, bool(f)) for o, f in zip(self.obs, self.failed)], bool)
 
 
 def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_node: int | None,
@@ -515,8 +547,7 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, star
     for e in env_list:
         e.close()
     obs_arr = [np.array(h) for h in obs_hist]
-    success = np.array([task.success(h, bool(f)) for h, f in zip(obs_arr, failed)])
-    return Rollouts(ret, disc, failed, handed, success, np.array([len(r) for r in rew_hist]),
+    return Rollouts(ret, disc, failed, handed, task.success, np.array([len(r) for r in rew_hist]),
                     np.array([h[0] for h in obs_arr]), obs_arr, [np.array(a) for a in act_hist],
                     [np.array(r) for r in rew_hist], frames, np.asarray(starts))
 
@@ -668,8 +699,9 @@ def best_split(v: np.ndarray, good: np.ndarray) -> float:
     return float((v[j - 1] + v[j]) / 2)
 
 
-def compute_threshold(task: Task, graph: list[Node], k: int, seed: int) -> tuple[float, dict]:
-    """Alg. 3 for node k: V-bar_k and what it was computed from."""
+def compute_threshold(task: Task, graph: list[Node], k: int, seed: int) -> dict:
+    """Alg. 3 for node k, lines 3-13: M starts from 1.5 Sigma_k, rolled out under T_k and
+    labelled good or bad by their returns; `set_threshold` does line 14."""
     node = graph[k]
     rng = np.random.default_rng(seed)
     starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.threshold_samples, rng)  # line 3
@@ -679,9 +711,21 @@ def compute_threshold(task: Task, graph: list[Node], k: int, seed: int) -> tuple
     # of all returns so that "good" still means "better than average" (not in the paper)
     R_bar = R[~ro.failed].mean() if not ro.failed.all() else R.mean()
     good = R > R_bar  # lines 7-13
-    v = value(node, ro.start_obs)
-    return best_split(v, good), {"R_bar": float(R_bar), "good": good, "v": v, "starts": starts,  # line 14
-                                 "start_obs": ro.start_obs}
+    return {"R_bar": float(R_bar), "good": good, "starts": starts, "start_obs": ro.start_obs}
+
+
+def set_threshold(task: Task, node: Node, th: dict) -> None:
+    """Alg. 3 line 14 for V_k as it is now: V-bar_k = the best split of V_k(s_i) against the
+    labels `th` holds (compute_threshold's), the good zone's sampled starts (Eq. 3 searches
+    from them) and Appendix D's w."""
+    if th is None:
+        raise RelayError("a node saved without Alg. 3's labelled starts cannot be a parent here; train it again")
+    v = value(node, th["start_obs"])
+    node.v_bar = best_split(v, th["good"])
+    node.zone = th["starts"][v > node.v_bar]
+    node.w = task.w if task.w is not None else appendix_d_w(v[th["good"]] if th["good"].any() else v,
+                                                              node.mu, task.mu_rho, task.difference)
+    node.alg3 = th
 
 
 # ---------------------------------------------------------------------------------------
@@ -890,6 +934,32 @@ def node_seed(seed: int, k: int) -> int:
     return seed * 1000 + 17 * k + 1
 
 
+def one_torch_thread(fn):
+    """Run `fn` with torch on one thread, then give the caller back its setting: the policies
+    are small, and one thread is as fast as two (benchmark/ppo_vs_sb3.py) while several runs
+    side by side stop fighting over cores. The CLI and the library calls get the same speed."""
+    @functools.wraps(fn)
+    def on_one_thread(*args, **kwargs):
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            torch.set_num_threads(threads)
+    return on_one_thread
+
+
+def snapshot(node: Node) -> tuple:
+    """pi_k, V_k (with their normalisers) and the threshold, zone and w of V_k: a node as it is now."""
+    return copy.deepcopy(node.agent.state_dict()), node.v_bar, node.zone, node.w
+
+
+def restore(node: Node, snap: tuple) -> None:
+    node.agent.load_state_dict(snap[0])
+    node.v_bar, node.zone, node.w = snap[1:]
+
+
+@one_torch_thread
 def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray, parent: int | None, seed: int,
                log=print, budget: int | None = None, label: str | None = None, uses_t0: bool = True,
                early_stop: bool = True, env_kwargs: dict | None = None, agent: Agent | None = None,
@@ -900,7 +970,12 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
     subtasks may change the physics). `agent`: continue training this one (CL's warm start)
     instead of a fresh one of size `hidden` (default task.ppo.hidden). `on_update(samples)`
     is called after every PPO update (testing curves). Appends the node to `graph` (while
-    training, so that the hook sees it) and returns it."""
+    training, so that the hook sees it) and returns it.
+
+    Our addition: every task.node_eval_every updates the node's chain is checked from rho_k
+    (`check_rate`); the node is done when two checks in a row reach the bar. A node that is
+    not done keeps the policy of its best check (PPO runs peak and collapse), and its parent
+    goes back to the V_parent and V-bar_parent that check ran against (see `train_policy`)."""
     t0 = time.perf_counter()
     k = len(graph)
     torch.manual_seed(seed)
@@ -912,28 +987,61 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
     node = Node(mu=np.asarray(mu, float), sigma=np.asarray(sigma, float), parent=parent, agent=agent,
                 t0=uses_t0 and parent is None, env_kwargs=env_kwargs)
     graph.append(node)
-    fns = [lambda: StartFrom(task.make_env(**env_kwargs), task, node.mu, node.sigma) for _ in range(task.ppo.n_envs)]
+    label = label or f"node {k}"
+    train_policy(task, graph, seed, budget or (task.root_steps if parent is None else task.node_steps), label, log,
+                 early_stop, on_update)
+    # "additional regression on the value function" (paper, Analyses): fit V_k to the
+    # returns of the final deterministic policy under T_k, which is what execution runs.
+    rng = np.random.default_rng(seed + 3)
+    starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.regression_episodes, rng)
+    ro = _rollouts(task, graph, starts, seed + 3, k, single_node=True)
+    obs, targets = regression_targets(task, node, ro)
+    v_net_before = copy.deepcopy(agent.v) if task.confusion_episodes else None
+    before, after = fit_value(agent, obs, targets, seed=seed)
+    th = compute_threshold(task, graph, k, seed + 4)
+    set_threshold(task, node, th)
+    if v_net_before is not None:
+        node.confusion = confusion_matrices(task, graph, k, v_net_before, th, seed + 5)
+    node.seconds = time.perf_counter() - t0
+    log(f"[{label}] done: {node.samples:,d} samples, {node.seconds:.0f} s; value regression mse {before:.3g} -> "
+        f"{after:.3g}; Alg. 3: R-bar {th['R_bar']:.1f}, {th['good'].mean() * 100:.0f}% good, V-bar {node.v_bar:.1f}")
+    return node
+
+
+def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: str, log=print,
+                 early_stop: bool = True, on_update: Callable[[int], None] | None = None) -> None:
+    """PPO on the last node of `graph` under T_k and Eq. 4, with its checks from rho_k.
+
+    With task.handover_regression, V_parent is refitted at every check to the returns that
+    followed the child's hand-overs (`handover_targets`), and V-bar_parent is recomputed for
+    the refitted V from Alg. 3's own labelled starts (`set_threshold`): the zone the child
+    hands over into is always the one V_parent's threshold defines. The policy kept at the end
+    (the last, if the node is done at that check, else the best-checked) comes back with the
+    parent as that check saw it."""
+    k, node = len(graph) - 1, graph[-1]
+    parent = node.parent
+    p = None if parent is None else graph[parent]
     handover_data = None
-    if task.handover_regression and parent is not None:
+    if task.handover_regression and p is not None:
         # the parent's own regression data, so that fitting it to hand-over states does not
         # make it forget its own start distribution
-        own = _rollouts(task, graph, task.sample_states(graph[parent].mu, math.sqrt(1.5) * graph[parent].sigma,
-                                                        task.regression_episodes, np.random.default_rng(seed + 6)),
-                        seed + 6, parent, single_node=True)
-        handover_data = [regression_targets(task, graph[parent], own)]
-    ppo = PPO(fns, task.ppo, agent=agent, step_hook=relay_hook(task, graph, k), seed=seed)
-    budget = budget or (task.root_steps if parent is None else task.node_steps)
-    label = label or f"node {k}"
-    streak = [0]
-    best = {"rate": -1.0, "update": 0, "state": None, "last": -1.0, "from": 0}  # the best evaluated policy so far
-    eval_rng = np.random.default_rng(seed + 1)
-
+        own = _rollouts(task, graph, task.sample_states(p.mu, math.sqrt(1.5) * p.sigma, task.regression_episodes,
+                                                        np.random.default_rng(seed + 6)), seed + 6, parent, True)
+        handover_data = [regression_targets(task, p, own)]
+    env_kwargs = node.env_kwargs
+    fns = [lambda: StartFrom(task.make_env(**env_kwargs), task, node.mu, node.sigma) for _ in range(task.ppo.n_envs)]
+    ppo = PPO(fns, task.ppo, agent=node.agent, step_hook=relay_hook(task, graph, k), seed=seed)
+    bar = task.root_success if parent is None and task.root_success is not None else task.node_success
     ended_by = "hand-over" if parent is not None else "T0-end" if node.t0 else ""
     rho_name = f"rho_{k}" if node.t0 or parent is not None else "rho"
+    eval_rng = np.random.default_rng(seed + 1)
+    best = {"rate": -1.0, "update": 0, "from": 0, "snap": None}  # the best-checked policy so far
+    last = {"rate": -1.0, "update": -1, "snap": None, "streak": 0, "final": 0}  # the last check; the last update
 
     def callback(info):
         if on_update is not None:
             on_update(info["samples"])
+        last["final"] = info["update"]
         line = (f"[{label}] update {info['update']:3d}/{info['n_updates']}  samples {info['samples']:8,d}  "
                 f"return {info['mean_return']:10.1f}  "
                 + (f"{ended_by:>9} {100 * info['hook_end_rate']:5.1f}%  " if ended_by else "")
@@ -945,55 +1053,39 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
         starts = task.sample_states(node.mu, node.sigma, task.node_eval_episodes, eval_rng)
         ro = execute(task, graph, starts, seed + 2, start_node=k, env_kwargs=env_kwargs)  # in its own physics
         rate = check_rate(task, ro)
-        bar = task.root_success if parent is None and task.root_success is not None else task.node_success
-        streak[0] = streak[0] + 1 if rate >= bar else 0
+        last.update(rate=rate, update=info["update"], snap=(snapshot(node), None if p is None else snapshot(p)),
+                    streak=last["streak"] + 1 if rate >= bar else 0)
         log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%" + _handover_calibration(task, graph, k, ro))
+        if rate > best["rate"]:
+            best.update(rate=rate, update=info["update"], snap=last["snap"])
         if handover_data is not None:  # our addition (task.handover_regression): V_parent learns what it gets there
             handover_data.append(handover_targets(task, graph, k, ro))
             X, Y = (np.concatenate(z) for z in zip(*handover_data))
-            fit_value(graph[parent].agent, X, Y, seed=seed + info["update"])
-        best["last"] = rate
-        if rate > best["rate"]:
-            best.update(rate=rate, update=info["update"], state=copy.deepcopy(agent.state_dict()))
+            fit_value(p.agent, X, Y, seed=seed + info["update"])
+            set_threshold(task, p, p.alg3)
         if info["samples"] < task.min_steps:  # patience counts from min_steps on: one lucky early check
             best["from"] = info["update"]     # (4 of 16) must not end a node whose success is sparse
         stalled = (task.patience is not None and (parent is not None or task.root_patience) and
                    info["update"] - max(best["update"], best["from"]) >= task.patience * task.node_eval_every)
         if early_stop and stalled:
             log(f"[{label}] no better chain success for {task.patience} checks: stopping")
-        return early_stop and (streak[0] >= 2 and info["samples"] >= task.min_steps or stalled)
+        return early_stop and (last["streak"] >= 2 and info["samples"] >= task.min_steps or stalled)
 
     try:
         ppo.learn(budget, callback)
     finally:
         ppo.close()
-    if streak[0] < 2 and best["state"] is not None and best["rate"] > best["last"]:
-        # budget or patience ran out before the node was done: keep its best evaluated policy
-        # (REFERENCE.md: PPO runs peak and collapse), not the last one
-        agent.load_state_dict(best["state"])
-        log(f"[{label}] not done; keeping the policy of update {best['update']} (chain success "
-            f"{100 * best['rate']:.1f}% vs {100 * best['last']:.1f}% at the end)")
     node.samples = ppo.samples
-    node.done = streak[0] >= 2
-    node.node_check = None if best["state"] is None else best["last"] if node.done else best["rate"]
-    # "additional regression on the value function" (paper, Analyses): fit V_k to the
-    # returns of the final deterministic policy under T_k, which is what execution runs.
-    rng = np.random.default_rng(seed + 3)
-    starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.regression_episodes, rng)
-    ro = _rollouts(task, graph, starts, seed + 3, k, single_node=True)
-    obs, targets = regression_targets(task, node, ro)
-    v_net_before = copy.deepcopy(agent.v) if task.confusion_episodes else None
-    before, after = fit_value(agent, obs, targets, seed=seed)
-    node.v_bar, th = compute_threshold(task, graph, k, seed + 4)
-    if v_net_before is not None:
-        node.confusion = confusion_matrices(task, graph, k, v_net_before, th, seed + 5)
-    node.zone = th["starts"][th["v"] > node.v_bar]
-    node.w = task.w if task.w is not None else appendix_d_w(th["v"][th["good"]] if th["good"].any() else th["v"],
-                                                              node.mu, task.mu_rho, task.difference)
-    node.seconds = time.perf_counter() - t0
-    log(f"[{label}] done: {node.samples:,d} samples, {node.seconds:.0f} s; value regression mse {before:.3g} -> "
-        f"{after:.3g}; Alg. 3: R-bar {th['R_bar']:.1f}, {th['good'].mean() * 100:.0f}% good, V-bar {node.v_bar:.1f}")
-    return node
+    node.done = last["streak"] >= 2
+    kept = last if node.done and last["update"] == last["final"] else best
+    if kept["snap"] is not None:
+        restore(node, kept["snap"][0])
+        if p is not None:
+            restore(p, kept["snap"][1])
+        if kept is best and best["update"] != last["final"]:
+            log(f"[{label}] not done; keeping the policy of update {best['update']} (chain success "
+                f"{100 * best['rate']:.1f}%; {100 * last['rate']:.1f}% at the last check)")
+    node.node_check = None if kept["snap"] is None else kept["rate"]
 
 
 TRY_SEED = 500_009  # try r of a node trains with seed + r * TRY_SEED (try 0: the node's own seed)
@@ -1015,8 +1107,7 @@ def train_node_tries(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.nd
     if parent is None or task.node_tries <= 1:
         return train_node(task, graph, mu, sigma, parent, seed, log,
                           on_update=None if on_update_for is None else on_update_for(0), **kw)
-    p_agent = graph[parent].agent
-    before = copy.deepcopy(p_agent.state_dict())
+    before = snapshot(graph[parent])
     label = kw.pop("label", None) or f"node {len(graph)}"
     tries: list[tuple[Node, dict]] = []
     for r in range(task.node_tries):
@@ -1025,11 +1116,11 @@ def train_node_tries(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.nd
             log(f"[{label}] not done (its best check from its rho {100 * (last.node_check or 0):.1f}%): try {r + 1} of "
                 f"{task.node_tries} from a fresh policy, seed {seed + r * TRY_SEED}")
             graph.pop()
-            p_agent.load_state_dict(before)
+            restore(graph[parent], before)
         spent = sum(n.samples for n, _ in tries)
         node = train_node(task, graph, mu, sigma, parent, seed + r * TRY_SEED, log, label=label,
                           on_update=None if on_update_for is None else on_update_for(spent), **kw)
-        tries.append((node, copy.deepcopy(p_agent.state_dict())))
+        tries.append((node, snapshot(graph[parent])))
         if node.done:
             break
     def rank(r):  # done first, then the best check from rho_k (never checked: lowest), then the earlier
@@ -1038,7 +1129,7 @@ def train_node_tries(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.nd
     r = max(range(len(tries)), key=rank)
     node, state = tries[r]
     graph[-1] = node
-    p_agent.load_state_dict(state)
+    restore(graph[parent], state)
     node.samples, node.seconds = sum(n.samples for n, _ in tries), sum(n.seconds for n, _ in tries)
     node.tries = len(tries)
     if len(tries) > 1:
@@ -1148,6 +1239,7 @@ def eq3_starts(task: Task, node: Node, n: int = 8) -> np.ndarray:
     return np.vstack([node.mu[None], nearest])
 
 
+@one_torch_thread
 def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = False, max_nodes: int | None = None,
                          log=print, mode: str | None = None, curve: "TestingCurve | None" = None,
                          chains: int | None = None, merge: bool = True) -> list[Node]:
@@ -1400,18 +1492,27 @@ def save_graph(task: Task, graph: list[Node], out: Path, seed: int, name: str = 
     out.mkdir(parents=True, exist_ok=True)
     nodes = []
     for k, n in enumerate(graph):
-        n.agent.save(out / f"node_{k}.pt")
+        n.agent.save(out / f"node_{k}.pt.tmp")
+        os.replace(out / f"node_{k}.pt.tmp", out / f"node_{k}.pt")  # a kill mid-write leaves the earlier file
         nodes.append({"mu": n.mu.tolist(), "sigma": n.sigma.tolist(), "parent": n.parent, "v_bar": n.v_bar, "w": n.w,
                       "samples": n.samples, "seconds": n.seconds, "t0": n.t0, "file": f"node_{k}.pt",
                       "zone": None if n.zone is None else n.zone.tolist(), "env_kwargs": n.env_kwargs,
                       "confusion": n.confusion, "chain": n.chain, "edge_of": n.edge_of, "check": n.check,
-                      "done": n.done, "node_check": n.node_check, "tries": n.tries})
+                      "done": n.done, "node_check": n.node_check, "tries": n.tries,
+                      "alg3": None if n.alg3 is None else {"starts": n.alg3["starts"].tolist(), "R_bar": n.alg3["R_bar"],
+                                                           "start_obs": n.alg3["start_obs"].tolist(),
+                                                           "good": n.alg3["good"].tolist()}})
     meta = {"task": task.name, "seed": seed, "mode": mode, "state_dim": len(task.mu_rho), "nodes": nodes}
     if merge is not None:  # Alg. 2: merged (Gamma) or not (Gamma')
         meta["merge"] = merge
-    tmp = out / (name + ".tmp")
-    tmp.write_text(json.dumps(meta, indent=1))
-    os.replace(tmp, out / name)  # atomic: a kill mid-write leaves the previous graph intact
+    write_atomic(out / name, json.dumps(meta, indent=1))
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write through a temporary file and a rename: a kill mid-write leaves the previous file intact."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "graph.json",
@@ -1442,7 +1543,7 @@ def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "grap
                         None if m.get("edge_of") is None else int(m["edge_of"]),
                         None if m.get("check") is None else float(m["check"]),
                         m.get("done"), None if m.get("node_check") is None else float(m["node_check"]),
-                        int(m.get("tries", 1)))
+                        int(m.get("tries", 1)), _alg3_of(m.get("alg3")))
         except (KeyError, TypeError, ValueError) as e:
             raise RelayError(f"{path}: corrupt node entry ({type(e).__name__}: {e})") from None
         try:
@@ -1455,6 +1556,13 @@ def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "grap
         raise RelayError(f"{path}: the saved policies observe {graph[0].agent.obs_dim} numbers, "
                          f"task {task.name!r} gives {env.observation_space.shape[0]}")
     return graph
+
+
+def _alg3_of(m: dict | None) -> dict | None:
+    if m is None:
+        return None
+    return {"starts": np.array(m["starts"], float), "start_obs": np.array(m["start_obs"], np.float32),
+            "good": np.array(m["good"], bool), "R_bar": float(m["R_bar"])}
 
 
 def handed_out(task: Task, out: Path) -> tuple[list[Node], list[Node]]:
@@ -1513,9 +1621,10 @@ def one_hidden(task: Task, graph: list[Node], fraction: float = 1.0) -> tuple:
 
 
 def train_nr(task: Task, auto: list[Node], seed: int, log=print, curve: TestingCurve | None = None) -> list[Node]:
-    """NR: AUTO's rho_k and per-node sample budgets, but no relay bonus and no hand-over
-    termination: every policy tries the original task on its own (the root keeps T_0, as in
-    AUTO). No edges; executed with the "max" rule (the highest V at every step)."""
+    """NR: the rho_k and per-node sample budgets of every node AUTO trained (`auto`: also the
+    nodes Alg. 1 did not hand out, so NR spends as many samples as AUTO), but no relay bonus
+    and no hand-over termination: every policy tries the original task on its own (the root
+    keeps T_0, as in AUTO). No edges; executed with the "max" rule (the highest V at every step)."""
     graph: list[Node] = []
     for k, node in enumerate(auto):
         offset = sum(n.samples for n in graph)
@@ -1526,8 +1635,9 @@ def train_nr(task: Task, auto: list[Node], seed: int, log=print, curve: TestingC
 
 
 def train_cl(task: Task, auto: list[Node], seed: int, log=print, curve: TestingCurve | None = None) -> list[Node]:
-    """CL: one policy trained on AUTO's rho_0, ..., rho_K in order, each stage warm-started
-    from the previous one with that node's sample budget (stage 0 under T_0, as AUTO's root)."""
+    """CL: one policy trained on AUTO's rho_0, ..., rho_K in order (`auto`: every node AUTO
+    trained, so CL spends as many samples as AUTO), each stage warm-started from the previous
+    one with that node's sample budget (stage 0 under T_0, as AUTO's root)."""
     agent, offset, stage = None, 0, []
     for k, node in enumerate(auto):
         stage = []
@@ -1569,14 +1679,14 @@ def compare(task: Task, out: Path, seeds: list[int], every: int, episodes: int, 
     so an interrupted comparison continues."""
     results = []
     for seed in seeds:
-        auto, auto_samples = None, 0
+        auto, auto_trained = None, []  # AUTO's handed-out graph; every node it trained (the samples it spent)
         for method in methods:
             folder = out / f"seed{seed}" / method.lower()
             rfile = folder / "result.json"
             if rfile.exists():
                 results.append(json.loads(rfile.read_text()))
                 if method == "AUTO":
-                    auto, auto_samples = handed_out(task, folder)[0], results[-1]["samples"]
+                    auto, auto_trained = handed_out(task, folder)
                 continue
             if method in ("ONE", "NR", "CL") and auto is None:
                 raise RelayError(f"{method} needs AUTO's graph for seed {seed}: include AUTO in the methods")
@@ -1590,14 +1700,15 @@ def compare(task: Task, out: Path, seeds: list[int], every: int, episodes: int, 
                 learn_relay_networks(train_task, folder, seed, log=log, mode=method.lower(), curve=curve)
                 graph, trained = handed_out(task, folder)  # what Alg. 1 handed out; samples: every trained node
                 if method == "AUTO":
-                    auto, auto_samples = graph, sum(n.samples for n in trained)
+                    auto, auto_trained = graph, trained
             else:
                 if method == "ONE":
-                    graph = train_one(task, auto_samples, seed, log, one_hidden(task, auto), curve)
+                    graph = train_one(task, sum(n.samples for n in auto_trained), seed, log, one_hidden(task, auto),
+                                      curve)
                 elif method == "NR":
-                    graph = train_nr(task, auto, seed, log, curve)
+                    graph = train_nr(task, auto_trained, seed, log, curve)
                 else:
-                    graph = train_cl(task, auto, seed, log, curve)
+                    graph = train_cl(task, auto_trained, seed, log, curve)
                 trained = graph
                 save_graph(task, graph, folder, seed)
             samples = int(sum(n.samples for n in trained))
@@ -1840,7 +1951,7 @@ def _list_of(kind):
 def analysis_main(argv: list[str]) -> int:
     """python relay.py {compare,alpha,size,confusion} TASK [options]: the paper's comparisons."""
     p = _Parser(prog=f"relay.py {argv[0]}", description=analysis_main.__doc__)
-    p.add_argument("task", choices=sorted(TASKS))
+    p.add_argument("task", help=f"{', '.join(sorted(TASKS))}, or FILE.py[:NAME] (your own Task)")
     p.add_argument("--seeds", type=_count("--seeds"), default=3, help="number of seeds (default 3)")
     p.add_argument("--first-seed", type=_count("--seed"), default=0, help="seeds are FIRST .. FIRST+N-1")
     p.add_argument("--every", type=_count("--every"), help="samples between testing-curve points "
@@ -1856,7 +1967,10 @@ def analysis_main(argv: list[str]) -> int:
         p.add_argument("--fractions", type=_list_of(float), default=[0.5, 1.0, 1.5])
     args = p.parse_args(argv[1:])
     torch.set_num_threads(1)
-    task = TASKS[args.task]()
+    try:
+        task = get_task(args.task)
+    except RelayError as e:
+        return _error(e)
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     every = args.every or 10 * task.ppo.n_envs * task.ppo.n_steps
     out = args.out or Path("runs") / f"{argv[0]}-{task.name}"
@@ -2000,11 +2114,16 @@ def print_summary(s: dict, log=print) -> None:
         log(f"Alg. 1's checks from rho, graphs of 1..{s['trained_nodes']} nodes: "
             + ", ".join("-" if c is None else f"{100 * c:.0f}%" for c in s["checks"])
             + f"; it handed out the best, the first {s['nodes']} nodes (the samples count all {s['trained_nodes']})")
-    log(f"task {s['task']}, seed {s['seed']}: {s['nodes']} nodes, {s['samples']:,d} samples, "
+    log(f"task {s['task']}, seed {s['seed']}: {plural(s['nodes'], 'node')}, {s['samples']:,d} samples, "
         + (f"{s['wall_seconds']:.0f} s; " if s.get("wall_seconds") is not None else
            f"{s['node_seconds']:.0f} s of node training; ")
-        + f"success from rho {100 * s['success_rate']:.0f}% over {s['eval_episodes']} rollouts, "
+        + f"success from rho {100 * s['success_rate']:.0f}% over {s['eval_episodes']} fresh rollouts, "
         f"mean return {s['mean_return']:.1f}" + _measures(s))
+    checks = s.get("checks") or []
+    if not chains and len(checks) >= s["nodes"] and checks[s["nodes"] - 1] is not None:
+        log("(Alg. 1's line-10 check of the same graph, on starts of its own: "
+            f"{100 * checks[s['nodes'] - 1]:.0f}%; the two differ by the starts drawn, and Alg. 1 chose "
+            "the graph by its check, so the fresh rollouts are the unbiased number)")
     a = s.get("root_alone")
     if a:
         log(f"node 0 alone from the same starts: success {100 * a['success_rate']:.0f}%, mean return "
@@ -2014,6 +2133,11 @@ def print_summary(s: dict, log=print) -> None:
 def _measures(s: dict) -> str:
     return (("" if s.get("mean_distance") is None else f", mean forward distance {s['mean_distance']:.2f} m")
             + ("" if s.get("mean_time_up") is None else f", longest time up {s['mean_time_up']:.2f} s"))
+
+
+def _error(e: Exception) -> int:
+    print(f"relay.py: error: {e}", file=sys.stderr)
+    return 2
 
 
 class _Parser(argparse.ArgumentParser):
@@ -2036,6 +2160,33 @@ def _count(name):
 ANALYSES = ("compare", "alpha", "size", "confusion")
 
 
+def make_run_folder(out: Path) -> None:
+    """Create the run folder `out`, or RelayError (one line) where it cannot be one."""
+    if out.exists() and not out.is_dir():
+        raise RelayError(f"--out {out} is a file, not a run folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise RelayError(f"--out {out}: cannot create the run folder ({e.strerror})") from None
+
+
+def saved_nodes(out: Path, argv: list[str]) -> str:
+    """What an interrupted training run left in `out`, and the command that continues it."""
+    try:
+        n = len(json.loads((out / "graph.json").read_text())["nodes"])
+    except (OSError, ValueError, KeyError, TypeError):
+        n = 0
+    if not n:
+        return f"no node had finished, nothing is saved in {out}; run the same command to start again"
+    again = [a for a in argv if a != "--resume"] + ([] if "--out" in argv else ["--out", str(out)]) + ["--resume"]
+    return (f"{plural(n, 'finished node')} saved in {out}; continue with: python relay.py "
+            + " ".join(shlex.quote(a) for a in again))
+
+
+def plural(n: int, word: str) -> str:
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] in ANALYSES:
@@ -2043,7 +2194,8 @@ def main(argv=None) -> int:
     p = _Parser(prog="relay.py", description="Relay networks (Kumar, Ha, Liu, CoRL 2018): learn a graph of PPO "
                 "policies that relay to each other, or evaluate a saved one.",
                 epilog="Comparisons: relay.py {compare,alpha,size,confusion} TASK --help")
-    p.add_argument("task", choices=sorted(TASKS), help="which task")
+    p.add_argument("task", help=f"which task: {', '.join(sorted(TASKS))}, or FILE.py[:NAME], a Task of your own "
+                   "(NAME, default `task`: a relay.Task or a function returning one)")
     p.add_argument("--out", type=Path, help="run folder (default runs/TASK)")
     p.add_argument("--seed", type=_count("--seed"), default=0, help="random seed (default 0)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its last finished node")
@@ -2066,8 +2218,11 @@ def main(argv=None) -> int:
         p.error("--render needs --evaluate DIR")
     if args.no_merge and args.chains is None:
         p.error("--no-merge needs --chains N")
-    torch.set_num_threads(1)  # small networks: 1 thread is as fast as 2 (REFERENCE.md)
-    task = TASKS[args.task]()
+    torch.set_num_threads(1)  # small networks: 1 thread is as fast as 2 (benchmark/ppo_vs_sb3.py)
+    try:
+        task = get_task(args.task)
+    except RelayError as e:
+        return _error(e)
     if args.episodes:
         task.eval_episodes = args.episodes
     if args.start_rule:
@@ -2078,7 +2233,8 @@ def main(argv=None) -> int:
     try:
         if args.evaluate is not None:
             if not args.evaluate.is_dir():
-                raise RelayError(f"run folder {args.evaluate} does not exist")
+                raise RelayError(f"run folder {args.evaluate} " + ("is a file, not a folder" if args.evaluate.exists()
+                                                                    else "does not exist"))
             graph, trained = handed_out(task, args.evaluate)
             ev = evaluate(task, graph, args.seed + 7)
             s = summary(task, graph, ev, args.seed, None, trained)
@@ -2110,6 +2266,9 @@ def main(argv=None) -> int:
             return 0
         if not args.resume and (out / "graph.json").exists():
             raise RelayError(f"{out} already holds a trained graph; pass --resume to continue it or --out to start anew")
+        if args.resume and not out.is_dir():
+            raise RelayError(f"--resume: there is no run folder {out}; drop --resume to start a new run there")
+        make_run_folder(out)
         mode = args.mode or task.mode
         learn_relay_networks(task, out, args.seed, args.resume, args.max_nodes, mode=mode,
                              chains=args.chains, merge=not args.no_merge)
@@ -2119,7 +2278,7 @@ def main(argv=None) -> int:
         s["method"] = mode.upper()
         if args.chains is not None:
             s["chains"], s["merge"] = chain_summary(task, graph, args.seed + 7), not args.no_merge
-        (out / "summary.json").write_text(json.dumps(s, indent=1))
+        write_atomic(out / "summary.json", json.dumps(s, indent=1))  # last: a readable one means the run ended
         print_summary(s)
         plotted = plot_rollouts(ev, out / "rollouts.png", obs_names=task.obs_names)
         if args.chains is not None and plot_graph(task, graph, out / "graph.png"):
@@ -2130,12 +2289,13 @@ def main(argv=None) -> int:
         print(f"relay.py: error: {e}", file=sys.stderr)
         return 2
     except NonFiniteError as e:
-        print(f"relay.py: stopped: {e}; the finished nodes are saved in {out}", file=sys.stderr)
+        print(f"relay.py: stopped: {e}; {saved_nodes(out, argv)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"\nrelay.py: interrupted; finished nodes are saved in {out}; continue with --resume", file=sys.stderr)
+        print(f"\nrelay.py: interrupted; {saved_nodes(out, argv)}", file=sys.stderr)
         return 130
 
 
 if __name__ == "__main__":
+    sys.modules.setdefault("relay", sys.modules[__name__])  # a user's task file imports this module, not a copy
     sys.exit(main())

@@ -5,6 +5,7 @@ Tiny budgets, seeded, no wall-clock asserts. Run: pytest
 import copy
 import json
 import math
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -177,15 +178,17 @@ def test_compute_threshold_labels_by_mean_return_of_unfailed_rollouts():
     task = small_task(threshold_samples=12)
     agent = value_agent(5, 1, feature=1)  # V increases with cos(theta)
     graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, agent, t0=True)]
-    v_bar, info = relay.compute_threshold(task, graph, 0, seed=1)
-    assert len(info["v"]) == 12
+    info = relay.compute_threshold(task, graph, 0, seed=1)
+    relay.set_threshold(task, graph[0], info)
+    v, v_bar = relay.value(graph[0], info["start_obs"]), graph[0].v_bar
+    assert len(v) == 12
     ro = relay._rollouts(task, graph, info["starts"], 1, 0, single_node=True)
     assert ro.failed.all()  # the do-nothing policy lets every pole fall below horizontal (T_0)
     R_bar = ro.discounted.mean()  # our fallback when no rollout survives; else the mean over survivors
     assert info["R_bar"] == pytest.approx(R_bar)
     np.testing.assert_array_equal(info["good"], ro.discounted > R_bar)
-    best, _ = brute_force_split(info["v"], info["good"])
-    assert np.mean((info["v"] > v_bar) == info["good"]) == pytest.approx(best)
+    best, _ = brute_force_split(v, info["good"])
+    assert np.mean((v > v_bar) == info["good"]) == pytest.approx(best)
 
 
 # ------------------------------------------------------------------ Eq. 3 next rho by SLSQP
@@ -515,7 +518,7 @@ def test_corrupt_or_mismatched_checkpoint_is_a_one_line_error(tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["nonsense"], "invalid choice"),
+    (["nonsense"], "unknown task"),
     (["cartpole", "--seed", "-1"], "--seed must be >= 0"),
     (["cartpole", "--seed", "x"], "--seed must be an integer"),
     (["cartpole", "--episodes", "0"], "--episodes must be >= 1"),
@@ -1133,10 +1136,12 @@ def test_handover_regression_targets_are_the_parents_return_after_the_handover()
 
 
 def test_handover_regression_refits_the_parent_while_the_child_trains(tmp_path):
-    task = small_task(handover_regression=True, success_target=2.0)
+    task = small_task(handover_regression=True, success_target=2.0, node_steps=512)
     graph = relay.learn_relay_networks(task, tmp_path / "a", seed=0, log=lambda *_: None, max_nodes=1)
     before = [p.detach().clone() for p in graph[0].agent.v.parameters()]
     pi_before = [p.detach().clone() for p in graph[0].agent.pi.parameters()]
+    outcomes = iter([False, False, True, True])  # node 1's checks: 0 % at update 2, 100 % at update 4 (kept)
+    task.check_success = lambda obs, failed: next(outcomes)
     graph = relay.learn_relay_networks(task, tmp_path / "a", seed=0, resume=True, log=lambda *_: None)
     assert len(graph) == 2
     assert any((a != b).any() for a, b in zip(before, graph[0].agent.v.parameters()))  # V_0 was refitted ...
@@ -1153,24 +1158,41 @@ def test_alg1_hands_out_the_graph_with_the_best_check_and_stops_after_nodes_that
     assert not relay.stalled([0.5, 0.4, 0.5], 2)
 
 
-def test_alg1_keeps_the_best_graph_as_it_was_when_checked(tmp_path):
-    # success = "stays on the track": checks between 0 and 1 even at a tiny budget; the hand-over
-    # regression refits V_k while node k+1 trains, so only a snapshot reproduces an earlier check
+def planned(*outcomes):
+    """A success test that gives these outcomes, one per episode it judges, then False: checks
+    whose rates the test sets, whatever the tiny policies do."""
+    it = iter(outcomes)
+    return lambda obs, failed: next(it, False)
+
+
+def three_checked_nodes(out, max_nodes=None):
+    """Alg. 1's line-10 checks of 1, 2, 3 nodes: 0 %, 100 %, 0 % (2 episodes each). Every node's
+    checks from rho_k: 0 % at update 2, 100 % at update 4, so each child keeps its second check
+    and its parent's V as the hand-over regression left it there."""
     task = small_task(keep_best=True, graph_patience=None, handover_regression=True, success_target=2.0,
-                      max_nodes=3, eval_episodes=8, success=lambda obs, failed: not failed)
-    graph = relay.learn_relay_networks(task, tmp_path, seed=6, log=lambda *_: None)
-    trained = relay.load_graph(task, tmp_path, 6)
+                      max_nodes=3, eval_episodes=2, node_steps=512, node_success=2.0,
+                      success=planned(False, False, True, True, False, False),
+                      check_success=planned(False, False, *[False, False, True, True] * 2))
+    return task, relay.learn_relay_networks(task, out, seed=0, max_nodes=max_nodes, log=lambda *_: None)
+
+
+def test_alg1_keeps_the_best_graph_as_it_was_when_checked(tmp_path):
+    task, graph = three_checked_nodes(tmp_path / "a")
+    trained = relay.load_graph(task, tmp_path / "a", 0)
     checks = [n.check for n in trained]
-    assert len(trained) == 3 and all(c is not None for c in checks)
-    assert len(graph) == relay.best_graph_size(checks) == 2  # this seed: checks 0 %, 100 %, 100 %
-    ev = relay.evaluate(task, graph, 6 + 100_000 + 1, task.eval_episodes)  # Alg. 1's own line-10 check
-    assert ev.success.mean() == checks[1]
-    obs = np.zeros((1, 5), np.float32)
-    assert relay.value(graph[1], obs)[0] != relay.value(trained[1], obs)[0]  # V_1 before node 2 refitted it
-    handed, all_nodes = relay.handed_out(task, tmp_path)
+    assert checks == [0.0, 1.0, 0.0] and len(graph) == relay.best_graph_size(checks) == 2
+    _, two = three_checked_nodes(tmp_path / "b", max_nodes=2)  # the same run, stopped at its 2-node check
+    obs = task.obs_of_state(task.sample_states(task.mu_rho, task.sigma_node, 8, np.random.default_rng(0)))
+    obs = obs.astype(np.float32)
+    for n, m in zip(graph, two):  # what Alg. 1 hands out is the graph its check saw ...
+        np.testing.assert_array_equal(relay.value(n, obs), relay.value(m, obs))
+        assert n.v_bar == m.v_bar
+    assert np.any(relay.value(graph[1], obs) != relay.value(trained[1], obs))  # ... not V_1 as node 2 refitted it
+    handed, all_nodes = relay.handed_out(task, tmp_path / "a")
     assert len(handed) == 2 and len(all_nodes) == 3
-    assert [relay.value(n, obs)[0] for n in handed] == [relay.value(n, obs)[0] for n in graph]
-    s = relay.summary(task, handed, ev, 6, 0.0, all_nodes)  # the CLI's table: 2 nodes used, 3 paid for
+    np.testing.assert_array_equal(relay.value(handed[1], obs), relay.value(graph[1], obs))
+    ev = relay.evaluate(task, handed, 0, 2)
+    s = relay.summary(task, handed, ev, 0, 0.0, all_nodes)  # the CLI's table: 2 nodes used, 3 paid for
     assert (s["nodes"], s["trained_nodes"], s["samples"]) == (2, 3, sum(n.samples for n in all_nodes))
     lines = []
     relay.print_summary(s, lines.append)
@@ -1178,28 +1200,24 @@ def test_alg1_keeps_the_best_graph_as_it_was_when_checked(tmp_path):
 
 
 def test_comparison_counts_every_node_alg1_trained_when_it_hands_out_fewer(tmp_path):
-    task = small_task(keep_best=True, graph_patience=None, handover_regression=True, success_target=2.0,
-                      max_nodes=3, eval_episodes=8, success=lambda obs, failed: not failed)
-    for st in task.subtasks:
-        st.steps = 256
-    results = relay.compare(task, tmp_path, [6], every=128, episodes=3, log=lambda *_: None,
-                            methods=("AUTO", "ONE"), write=False)
-    auto, one = results
+    task = small_task(keep_best=True, graph_patience=None, success_target=2.0, max_nodes=3, eval_episodes=2,
+                      success=planned(False, False, True, True, False, False), check_success=lambda o, f: False)
+    auto, one = relay.compare(task, tmp_path, [6], every=10 ** 6, episodes=3, log=lambda *_: None,
+                              methods=("AUTO", "ONE"), write=False)
     handed, trained = relay.handed_out(task, tmp_path / "seed6" / "auto")
-    assert (len(handed), len(trained)) == (2, 3)  # the same seed as above: 2 of 3 nodes handed out
+    assert (len(handed), len(trained)) == (2, 3)  # line-10 checks 0 %, 100 %, 0 %: 2 of 3 nodes handed out
     assert auto["nodes"] == 2 and auto["samples"] == sum(n.samples for n in trained) > sum(n.samples for n in handed)
     assert auto["curve"][-1]["samples"] == auto["samples"] and one["samples"] == auto["samples"]
 
 
 def test_alg1_stops_when_the_last_nodes_made_the_graph_worse(tmp_path):
-    task = small_task(keep_best=True, graph_patience=1, handover_regression=True, success_target=2.0, max_nodes=4,
-                      eval_episodes=8, success=lambda obs, failed: not failed)
+    task = small_task(keep_best=True, graph_patience=1, success_target=2.0, max_nodes=4, eval_episodes=2,
+                      success=planned(True, True, True, True, True, False), check_success=lambda o, f: False)
     lines = []
     relay.learn_relay_networks(task, tmp_path, seed=3, log=lines.append)
     checks = [n.check for n in relay.load_graph(task, tmp_path, 3)]
-    assert len(checks) == 3  # this seed: 100 %, 100 %, 87.5 %: the third node made it worse
-    assert not any(relay.stalled(checks[:n], 1) for n in range(1, len(checks)))  # it did not stop too early
-    assert len(checks) == 4 or (relay.stalled(checks, 1) and any("below its best check" in l for l in lines))
+    assert checks == [1.0, 1.0, 0.5]  # the third node made the graph worse: Alg. 1 stops, one short of max_nodes
+    assert any("below its best check" in l for l in lines)
 
 
 def test_alpha_sweep_reuses_the_comparison_and_shares_its_root(comparison):
@@ -1442,3 +1460,197 @@ def test_a_node_that_is_not_done_is_trained_again_from_its_parent_as_it_was(tmp_
     graph = [copy.deepcopy(root)]
     node = relay.train_node_tries(task, graph, mu, task.sigma_node, 0, seed=5, log=lambda *_: None)
     assert node.done and node.tries == 1 and node.samples == 256 and len(graph) == 2
+
+
+# ------------------------------------------------------------------ what a node keeps, what Alg. 1 reports
+def policy_part(agent: Agent) -> dict:
+    """pi_k with its normaliser: what the final value regression leaves alone."""
+    return {k: v.clone() for k, v in agent.state_dict().items() if not k.startswith("v.")}
+
+
+def same_tensors(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.fixture(scope="module")
+def kept_child():
+    """A root, then a child that is never done (bar 2.0) over 5 updates with checks at updates
+    2 (50 %) and 4 (100 %), the hand-over regression on; what the child and its parent were
+    at every update (before that update's check: the pair the check runs)."""
+    task = small_task(handover_regression=True, node_eval_every=2, node_steps=128 * 5, node_success=2.0)
+    graph = []
+    relay.train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
+    v_bar_trained = graph[0].v_bar
+    outcomes = iter([True, False, True, True])  # the checks' episodes, in order: 50 % at update 2, 100 % at 4
+    task.check_success = lambda obs, failed: next(outcomes)
+    seen = {}
+
+    def on_update(samples):
+        seen[samples // 128] = (policy_part(graph[1].agent), relay.snapshot(graph[0]))
+    lines = []
+    relay.train_node(task, graph, task.mu_rho, task.sigma_node, 0, seed=1, log=lines.append, on_update=on_update)
+    return task, graph, seen, v_bar_trained, lines
+
+
+def test_a_node_that_is_not_done_ends_on_its_best_checked_policy_not_on_its_last_update(kept_child):
+    task, graph, seen, _, lines = kept_child
+    child = graph[1]
+    assert child.samples == 128 * 5 and not child.done and child.node_check == 1.0  # the rate of the policy kept
+    assert same_tensors(policy_part(child.agent), seen[4][0])  # update 4's policy, the best check ...
+    assert not same_tensors(policy_part(child.agent), seen[5][0])  # ... not update 5's, which no check saw
+    assert any("keeping the policy of update 4" in l for l in lines)
+
+
+def test_the_kept_policy_comes_back_with_the_parent_its_check_ran_against(kept_child):
+    task, graph, seen, _, _ = kept_child
+    parent_then = seen[4][1]
+    assert not same_tensors(seen[2][1][0], parent_then[0])  # V_0 was refitted between the checks ...
+    assert same_tensors(graph[0].agent.state_dict(), parent_then[0])  # ... and is back as update 4's check saw it
+    assert graph[0].v_bar == parent_then[1]
+
+
+def test_the_handover_regression_recomputes_v_bar_for_the_refitted_v(kept_child):
+    task, graph, seen, v_bar_trained, _ = kept_child
+    root = graph[0]
+    th = root.alg3
+    assert root.v_bar != v_bar_trained  # the refitted V_0 has a threshold of its own ...
+    assert root.v_bar == relay.best_split(relay.value(root, th["start_obs"]), th["good"])  # ... Alg. 3's on its labels
+    np.testing.assert_array_equal(root.zone, th["starts"][relay.value(root, th["start_obs"]) > root.v_bar])
+
+
+def test_nr_and_cl_spend_every_sample_auto_spent_when_alg1_hands_out_fewer_nodes(tmp_path):
+    task = small_task(eval_episodes=2)
+    torch.manual_seed(0)
+    mus = [task.mu_rho0, np.array([0.0, 1.0, 0.0, 0.0]), np.array([0.0, 2.0, 0.0, 0.0])]
+    trained = [relay.Node(mu, task.sigma_node, k - 1 if k else None, Agent(5, 1, (16, 16)), 1.0, samples=s,
+                          t0=k == 0, check=c) for k, (mu, s, c) in enumerate(zip(mus, [128, 256, 128], [0.5, 1.0, 0.0]))]
+    auto = tmp_path / "seed0" / "auto"
+    relay.save_graph(task, trained, auto, 0)
+    relay.save_graph(task, trained[:2], auto / "best", 0)  # Alg. 1 handed out 2 of its 3 nodes
+    (auto / "result.json").write_text(json.dumps({"method": "AUTO", "seed": 0, "nodes": 2, "samples": 512}))
+    results = relay.compare(task, tmp_path, [0], every=10 ** 6, episodes=2, log=lambda *_: None,
+                            methods=("AUTO", "ONE", "NR", "CL"), write=False)
+    assert {r["method"]: r["samples"] for r in results} == {"AUTO": 512, "ONE": 512, "NR": 512, "CL": 512}
+    assert [n.samples for n in relay.load_graph(task, tmp_path / "seed0" / "nr", 0)] == [128, 256, 128]
+
+
+def test_the_summary_gives_alg1s_own_check_beside_the_fresh_evaluation_and_why_they_differ():
+    s = {"task": "cartpole", "seed": 0, "nodes": 1, "trained_nodes": 1, "samples": 128, "checks": [0.97],
+         "wall_seconds": 1.0, "node_seconds": 1.0, "success_rate": 0.98, "mean_return": 1.0, "eval_episodes": 100,
+         "per_node": [], "root_alone": None}
+    lines = []
+    relay.print_summary(s, lines.append)
+    assert any("1 node," in l and "98% over 100 fresh rollouts" in l for l in lines)  # "1 node", not "1 nodes"
+    assert any("line-10 check of the same graph" in l and "97%" in l and "starts drawn" in l for l in lines)
+
+
+def test_library_training_runs_torch_on_one_thread_as_the_cli_does(tmp_path):
+    task = small_task(max_nodes=1)
+    threads = []
+    torch.set_num_threads(2)
+    try:
+        relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda *_: threads.append(torch.get_num_threads()))
+        assert threads and set(threads) == {1}
+        assert torch.get_num_threads() == 2  # the caller's setting comes back
+    finally:
+        torch.set_num_threads(1)
+
+
+# ------------------------------------------------------------------ CLI: bad input is one line, exit 2, nothing lost
+TINY_TASK = '''
+from pathlib import Path
+import relay
+from ppo import PPOConfig
+
+def task():
+    t = relay.cartpole_task()
+    t.name = "tiny"
+    t.ppo = PPOConfig(n_envs=2, n_steps=64, epochs=2, minibatch=64, hidden=(16, 16))
+    for k, v in dict(root_steps=256, node_steps=256, node_eval_every=2, node_eval_episodes=2, eval_episodes=4,
+                     threshold_samples=8, regression_episodes=2, max_nodes=2, success_target=2.0).items():
+        setattr(t, k, v)
+    flag, out = Path(__file__).with_suffix(".interrupt"), Path(__file__).parent / "run"
+    success = t.success
+
+    def interrupted(obs, failed):  # Ctrl-C at the first episode after `flag` exists and N nodes are saved
+        if flag.exists() and len(list(out.glob("node_*.pt"))) >= int(flag.read_text()):
+            flag.unlink()
+            raise KeyboardInterrupt
+        return success(obs, failed)
+    t.success = interrupted
+    return t
+'''
+
+
+@pytest.fixture
+def tiny_task_file(tmp_path):
+    path = tmp_path / "tiny.py"
+    path.write_text(TINY_TASK)
+    return path
+
+
+def test_cli_trains_a_task_from_a_users_file(tiny_task_file, capsys):
+    assert relay.main([str(tiny_task_file), "--out", str(tiny_task_file.parent / "run")]) == 0
+    assert "task tiny, seed 0: " in capsys.readouterr().out
+    assert relay.main([f"{tiny_task_file}:nothing"]) == 2
+    assert "has no Task named 'nothing'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("make, args, message", [
+    (lambda d: (d / "README.md").write_text("x"), ["--out", "{d}/README.md"], "is a file, not a run folder"),
+    (lambda d: (d / "README.md").write_text("x"), ["--out", "{d}/README.md/sub"], "cannot create the run folder"),
+    (lambda d: None, ["--resume", "--out", "{d}/never"], "there is no run folder"),
+    (lambda d: (d / "README.md").write_text("x"), ["--evaluate", "{d}/README.md"], "is a file, not a folder"),
+    (lambda d: None, ["--evaluate", "{d}/never"], "does not exist"),
+])
+def test_cli_bad_run_folders_are_one_line_errors(tmp_path, capsys, make, args, message):
+    make(tmp_path)
+    assert relay.main(["cartpole", *[a.format(d=tmp_path) for a in args]]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_cli_interrupt_prints_the_command_that_resumes_the_folder_it_was_training(tiny_task_file, capsys):
+    run = tiny_task_file.parent / "run"
+    flag = tiny_task_file.with_suffix(".interrupt")
+    flag.write_text("0")  # Ctrl-C while node 0 trains: nothing is saved, and the message says so
+    assert relay.main([str(tiny_task_file), "--out", str(run), "--seed", "3"]) == 130
+    assert "no node had finished, nothing is saved" in capsys.readouterr().err
+    flag.write_text("1")  # Ctrl-C after node 0 is saved
+    assert relay.main([str(tiny_task_file), "--out", str(run), "--seed", "3"]) == 130
+    err = capsys.readouterr().err
+    assert "1 finished node saved" in err
+    command = err.split("continue with: python relay.py ")[1].split()
+    assert command == [str(tiny_task_file), "--out", str(run), "--seed", "3", "--resume"]
+    assert relay.main(command) == 0  # typed as printed, it resumes that folder
+    assert "resuming from 1 finished node(s) in " + str(run) in capsys.readouterr().out
+
+
+def readme_bad_input_rows() -> list[tuple[str, str]]:
+    rows = [l.split("|")[1:3] for l in (HERE / "README.md").read_text().splitlines()
+            if l.strip().startswith("| `python relay.py ")]
+    return [(cmd.strip().strip("`"), msg.strip().strip("`")) for cmd, msg in rows]
+
+
+def test_the_readmes_bad_input_table_is_what_the_cli_does(monkeypatch, capsys):
+    rows = readme_bad_input_rows()
+    assert len(rows) >= 10
+    monkeypatch.chdir(HERE)
+    for command, message in rows:
+        try:
+            code = relay.main(shlex.split(command)[2:])
+        except SystemExit as e:  # argparse's own errors exit from inside main
+            code = e.code
+        assert code == 2, command
+        err = capsys.readouterr().err
+        assert err.strip().splitlines() == [err.strip()] and message in err, (command, err)
+    assert not (HERE / "runs" / "no-such-run").exists() and (HERE / "README.md").is_file()
+
+
+def test_the_readme_states_the_node_bars_the_tasks_use():
+    text = (HERE / "README.md").read_text()
+    bullet = text[text.index("**When is a node done?**"):].split("\n- ")[0]
+    default = relay.Task.__dataclass_fields__["node_success"].default
+    assert f"default {default}" in bullet and f"cartpole sets {relay.cartpole_task().node_success}" in bullet
+    assert {relay.TASKS[t]().node_success for t in ("hopper", "walker", "walker-push", "humanoid")} == {0.8}
+    assert "the robots 0.8" in bullet
