@@ -9,7 +9,9 @@ that work on numpy arrays and, unchanged, on torch tensors (pass `xp=torch`), so
 relay optimiser can differentiate through them.
 
 Tasks follow Appendix B of Kumar, Ha, Liu, "Expanding Motor Skills using Relay
-Networks" (CoRL 2018); model numbers are from ../shared/REFERENCE.md.
+Networks" (CoRL 2018). The robots' models (link lengths, masses, joint limits, torque scales,
+0.002 s physics steps, 4 per action) follow OpenAI Gym's Hopper and Walker2d (gym/envs/mujoco/
+assets/hopper.xml, walker2d.xml), which Appendix B names as the paper's models.
 """
 from __future__ import annotations
 
@@ -271,7 +273,7 @@ class PlanarRobot(PygameView, gym.Env):
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 125}
     links: tuple = ()
-    dt = 0.008  # s per action: 4 physics steps of 2 ms (REFERENCE.md)
+    dt = 0.008  # s per action: 4 physics steps of 2 ms (Gym's Hopper: frame_skip 4, timestep 0.002)
     substeps = 8  # pymunk steps of 1 ms per action: 2 per 2 ms physics step
     joint_damping = 1.0  # N m s / rad, as MuJoCo's hopper file
     alive_bonus = 1.0  # kappa
@@ -295,7 +297,7 @@ class PlanarRobot(PygameView, gym.Env):
     def _build(self):
         self.space = pymunk.Space()
         self.space.gravity = (0.0, -9.81)
-        self.space.collision_slop = 0.002  # the default 0.1 m lets bodies sink (REFERENCE.md)
+        self.space.collision_slop = 0.002  # pymunk's default 0.1 (Space.collision_slop) is 10 cm here: bodies sink
         ground = pymunk.Segment(self.space.static_body, (-1e4, 0.0), (1e4, 0.0), 0.0)
         ground.friction = 0.9
         self.space.add(ground)

@@ -1,7 +1,7 @@
 """A small PPO (Schulman et al. 2017) with a value head, for any gymnasium Box-action env.
 
 Read top to bottom: `PPOConfig` (hyperparameters, defaults from the authors' OpenAI
-baselines ppo1 setting, ../shared/REFERENCE.md), `Agent` (policy, value function and the
+baselines ppo1 setting, github.com/openai/baselines, which the paper's authors' code forks), `Agent` (policy, value function and the
 normalisers they depend on, savable as one file), `gae` (generalised advantage
 estimation), and `PPO.learn` (rollout of several env copies in lockstep with batched
 torch inference, then clipped-objective updates).
@@ -247,7 +247,7 @@ class PPO:
                 self.ret_rms.update(self.disc_ret)
                 agent.ret_std.fill_(float(np.sqrt(self.ret_rms.var.item())) + 1e-8)
             scaled = rew / float(agent.ret_std)
-            if trunc.any():  # a time-limit cut is not a death: bootstrap with gamma * V(s_T) (REFERENCE.md)
+            if trunc.any():  # a time-limit cut is not a death: bootstrap with gamma * V(s_T) (Pardo et al., ICML 2018)
                 scaled[trunc] += cfg.gamma * self._values(next_obs[trunc])
             done = term | trunc
             z_b[t], act_b[t], logp_b[t], val_b[t] = z.numpy(), a_np, logp.numpy(), v.numpy()

@@ -103,8 +103,6 @@ class Task:
     node_steps: int = 300_000  # PPO budget of every later node
     node_success: float = 0.9  # a node is done when its chain succeeds this often from rho_k, twice in a row
     check_success: Callable[[np.ndarray, bool], bool] | None = None  # the success of those checks (None: `success`)
-    root_success: float | None = None  # our addition: the root's own bar (None: node_success); every chain ends in it
-    root_patience: bool = True  # False: `patience` does not stop the root (it trains to root_success or root_steps)
     node_eval_every: int = 5  # PPO updates between those checks
     node_eval_episodes: int = 32
     success_target: float = 0.95  # Alg. 1 line 10: "the graph succeeds from rho"
@@ -118,7 +116,6 @@ class Task:
     patience: int | None = None  # also stop a node after this many checks without a better chain success (from min_steps on)
     confusion_episodes: int = 0  # > 0: record Fig. 3c/d confusion matrices for every node (extra rollouts)
     trust_z: float | None = None  # zones and Eq. 3 (solve_eq3) hold only states within this many std of the node's data
-    step_z: float | None = None  # our addition: Eq. 3's mu_rho_{k+1} within this many std of rho_k (see step_constraint)
     handover_regression: bool = False  # our addition: refit V_parent on the child's hand-over states at every check
     distance: Callable[[np.ndarray], float] | None = None  # forward distance of an episode (T+1, obs_dim), reported
     time_up: Callable[[np.ndarray], float] | None = None  # longest time on its feet in an episode (T+1, obs_dim), reported
@@ -264,8 +261,7 @@ def robot_recovered(cls, min_distance: float = 1.0) -> Callable[[np.ndarray, boo
     and it moved forward at least `min_distance` m in that last stretch. Unlike
     `robot_success` a fall before that stretch is allowed: a rho_k that starts upright
     (a backward lean) is solved by a child that falls, gets up and relays, and that is the
-    skill the chain needs from supine (walker, session 8: the 2-node graph that succeeds 100 %
-    from supine had a node 1 at 44 % strict, 94 % by this test, from rho_1)."""
+    skill the chain needs from supine."""
     distance = robot_forward_distance(cls)
 
     def recovered(obs: np.ndarray, failed: bool) -> bool:
@@ -336,14 +332,11 @@ TASKS: dict[str, Callable[[], Task]] = {
     "cartpole": cartpole_task,
     "hopper": lambda: robot_task("hopper", "RelayHopper-v0", envs.Hopper, "supine"),
     "walker-push": lambda: robot_task("walker-push", "RelayWalker2D-v0", envs.Walker2D, "pushed", success_target=0.9),
-    # gamma 0.998 (V looks ~4 s ahead, not ~1 s): a walker falls seconds after a hand-over that
-    # V_0 at 0.99 called good; from supine 16 % at 0.99, 51 % at 0.995, 100 % at 0.998 (README)
+    # gamma 0.998: V looks ~4 s ahead, not ~1 s, and a walker can fall seconds after a hand-over;
     # check_success: a node's check from rho_k allows a fall before it gets up and walks (see
-    # robot_recovered); strict checks kept "stay balanced" policies that cannot get up (README)
-    # step_z 3 (rho_1 at most 3 std from rho_0) was tried on seeds 2-8 and rejected (README)
-    # node_tries 3: whether node 1's PPO finds the hand-over at all varies from seed to seed (README)
-    # settle 0.2 s: a get-up's swing that passes through the root's bounds for under 0.2 s (on
-    # seeds 0-12 always under a child, before the root) is not yet up: leaving them then is no fall
+    # robot_recovered), else the checks keep "stay balanced" policies that cannot get up;
+    # node_tries 3: whether node 1's PPO finds the hand-over at all varies from seed to seed;
+    # settle 0.2 s: a get-up's swing through the root's bounds for under 0.2 s is not yet up
     "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7,
                                  ppo=PPOConfig(gamma=0.998), check_success=robot_recovered(envs.Walker2D),
                                  node_tries=3, success=robot_success(envs.Walker2D, settle=0.2)),
@@ -418,9 +411,8 @@ def in_zone(task: Task, node: Node, obs: np.ndarray) -> tuple[np.ndarray, np.nda
     the root's own T_0 would end its episode is outside the root's zone (the value of a
     terminal state is 0); and, with task.trust_z set, so is a state with any observation
     entry more than trust_z standard deviations from the mean of what node k trained on
-    (its observation normaliser). Without the second, children learned to hand over in
-    states V_parent overrates: on the hopper, failed hand-overs had a knee velocity ~8 std
-    out and V_0 ~30 % above the return that followed.
+    (its observation normaliser). Without the second, children learn to hand over in states
+    V_parent overrates, far outside what the parent ever saw.
     """
     v = value(node, obs)
     zone = v > node.v_bar
@@ -817,53 +809,26 @@ def trust_constraint(task: Task, node: Node) -> Callable | None:
     return constraint
 
 
-def step_constraint(task: Task, node: Node) -> Callable | None:
-    """Our bound on Eq. 3's step (None without task.step_z): mu_rho_{k+1} lies within step_z
-    std of node k's own start distribution rho_k, ||(s - mu_k) / sigma_k||_2 <= step_z over the
-    entries with sigma_k > 0 (task.difference wraps angles), as C(s) = step_z^2 - that^2 >= 0.
-    Eq. 3 alone goes as far as V_k allows: walker roots whose V rated steep backward leans as
-    good put rho_1 3.8-5.7 std from rho_0, and node 1 never learned to get the walker up from
-    there; rho_1 2.5-3.0 std away gave 87-100 % graphs with 2 nodes (session 8). step_z 3 on
-    the walker (session 9, seeds 2-8) did not make it better, so no task sets it (README)."""
-    if task.step_z is None:
-        return None
-    mu = torch.as_tensor(node.mu, dtype=torch.float64)
-    inv = torch.as_tensor(np.divide(1.0, node.sigma, out=np.zeros(len(node.sigma)), where=node.sigma > 0))
-
-    def constraint(s, xp=torch):
-        z = task.difference(s, mu, xp) * inv
-        return (task.step_z ** 2 - (z ** 2).sum())[None]
-    return constraint
-
-
 def solve_eq3(task: Task, node: Node) -> tuple[np.ndarray, dict]:
     """Alg. 1 line 12: mu_rho_{k+1} by Eq. 3 over node k's good zone, searched from
     `eq3_starts`, under the task's C(s) and state box.
 
     Eq. 3's "V_k(s) >= V-bar_k" stands for "s is in node k's zone", so with task.trust_z
-    the answer must also pass the zone's trust test. Without it, V_0 of a walker root
-    trained standing rated lying flat (y 11.9 std, theta 11.5 std from its data) at
-    V-bar_0, and Eq. 3 put rho_1 there, where the root's zone never holds a state (walker
-    seed 2, session 7). With task.step_z the answer must also be a bounded step from rho_k
-    (`step_constraint`). We solve with C(s) first and again with these tests added
-    (`trust_constraint`, `step_constraint`) only when that answer fails one: constraints the
-    argmin already meets leave it where it is, and the first solve keeps every result
-    measured before (SLSQP's path with extra inactive constraints differs in the last bits)."""
+    the answer must also pass the zone's trust test (`trust_constraint`): V_k is only known
+    where pi_k has been, and a walker root trained standing rated lying flat (11.9 std from
+    its data) at V-bar_0, where its zone never holds a state. We solve with C(s) first and
+    again with the trust test added only when that answer fails it: a constraint the argmin
+    already meets leaves it where it is."""
     solve = functools.partial(next_mu_rho, value_of_state(task, node), node.v_bar, eq3_starts(task, node),
                               task.mu_rho, node.w, bounds=list(zip(task.state_low, task.state_high)),
                               difference=task.difference)
     mu, info = solve(constraint=task.constraint)
-    extra = {name: c for name, c in (("trust", trust_constraint(task, node)), ("step", step_constraint(task, node)))
-             if c is not None}
-    failed = [name for name, c in extra.items() if float(c(torch.as_tensor(mu)).min()) < 0.0]
-    if failed:
-        parts = ([task.constraint] if task.constraint is not None else []) + list(extra.values())
-
-        def all_of(s, xp=torch):
-            return torch.cat([c(s, xp) for c in parts])
-        mu, info = solve(constraint=all_of)
-    info["trust_resolved"] = "trust" in failed
-    info["step_resolved"] = "step" in failed
+    trust = trust_constraint(task, node)
+    info["trust_resolved"] = trust is not None and float(trust(torch.as_tensor(mu)).min()) < 0.0
+    if info["trust_resolved"]:
+        parts = [c for c in (task.constraint, trust) if c is not None]
+        mu, info = solve(constraint=lambda s, xp=torch: torch.cat([c(s, xp) for c in parts]))
+        info["trust_resolved"] = True
     return mu, info
 
 
@@ -959,6 +924,17 @@ def restore(node: Node, snap: tuple) -> None:
     node.v_bar, node.zone, node.w = snap[1:]
 
 
+def require_positive_bonus(parent: Node) -> None:
+    """Eq. 4 pays alpha * V_parent(s_tf) for a hand-over into the parent's zone V_parent >
+    V-bar_parent, and nothing for a failure: the bonus must be a reward, so V-bar_parent > 0.
+    With returns below 0 it is a penalty and children learn to avoid the hand-over (the
+    paper's tasks all have rewards >= 0), so such a task is refused, with what to change."""
+    if not parent.v_bar > 0:
+        raise RelayError(f"Eq. 4's relay bonus alpha * V needs returns above 0, but V-bar of the parent node is "
+                         f"{parent.v_bar:.3g}: shift the task's rewards up by a constant so that every step's "
+                         "reward is >= 0 (e.g. gymnasium.wrappers.TransformReward) and train again")
+
+
 @one_torch_thread
 def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray, parent: int | None, seed: int,
                log=print, budget: int | None = None, label: str | None = None, uses_t0: bool = True,
@@ -978,6 +954,8 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
     goes back to the V_parent and V-bar_parent that check ran against (see `train_policy`)."""
     t0 = time.perf_counter()
     k = len(graph)
+    if parent is not None:
+        require_positive_bonus(graph[parent])
     torch.manual_seed(seed)
     env_kwargs = dict(env_kwargs or {})
     env = task.make_env(**env_kwargs)
@@ -1031,7 +1009,7 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
     env_kwargs = node.env_kwargs
     fns = [lambda: StartFrom(task.make_env(**env_kwargs), task, node.mu, node.sigma) for _ in range(task.ppo.n_envs)]
     ppo = PPO(fns, task.ppo, agent=node.agent, step_hook=relay_hook(task, graph, k), seed=seed)
-    bar = task.root_success if parent is None and task.root_success is not None else task.node_success
+    bar = task.node_success
     ended_by = "hand-over" if parent is not None else "T0-end" if node.t0 else ""
     rho_name = f"rho_{k}" if node.t0 or parent is not None else "rho"
     eval_rng = np.random.default_rng(seed + 1)
@@ -1065,7 +1043,7 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
             set_threshold(task, p, p.alg3)
         if info["samples"] < task.min_steps:  # patience counts from min_steps on: one lucky early check
             best["from"] = info["update"]     # (4 of 16) must not end a node whose success is sparse
-        stalled = (task.patience is not None and (parent is not None or task.root_patience) and
+        stalled = (task.patience is not None and
                    info["update"] - max(best["update"], best["from"]) >= task.patience * task.node_eval_every)
         if early_stop and stalled:
             log(f"[{label}] no better chain success for {task.patience} checks: stopping")
@@ -1330,8 +1308,7 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
             log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{len(graph)} = {np.round(mu, 3).tolist()}  V_{k} = {info['v']:.1f} "
                 f"(V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}"
                 + (f" (re-solved inside the zone's trust region, trust_z {task.trust_z:g})"
-                   if info["trust_resolved"] else "")
-                + (f" (re-solved within step_z {task.step_z:g} std of rho_{k})" if info["step_resolved"] else ""))
+                   if info["trust_resolved"] else ""))
             label = None if chains is None else f"chain {i} node {len(graph)}"
             near = nearest_node(task, graph, mu, task.sigma_node, i) if chains is not None else None
             if near is not None:
@@ -1365,8 +1342,7 @@ def best_graph_size(checks: list) -> int:
     the line-10 checks (checks[k]: success from rho of nodes 0..k; None: not recorded): the
     graph that succeeded most often, the smallest of equals. Alg. 1 only ever adds nodes, and
     a weak deep node makes the graph worse than before it (execution starts at the highest
-    V, which is the deepest node's, since each level's V carries alpha times its parent's):
-    walker-push's 2-node graph succeeded 85 %, its 4-node graph 0 %."""
+    V, which is the deepest node's, since each level's V carries alpha times its parent's)."""
     return int(np.argmax([-1.0 if c is None else c for c in checks])) + 1
 
 
@@ -2121,9 +2097,8 @@ def print_summary(s: dict, log=print) -> None:
         f"mean return {s['mean_return']:.1f}" + _measures(s))
     checks = s.get("checks") or []
     if not chains and len(checks) >= s["nodes"] and checks[s["nodes"] - 1] is not None:
-        log("(Alg. 1's line-10 check of the same graph, on starts of its own: "
-            f"{100 * checks[s['nodes'] - 1]:.0f}%; the two differ by the starts drawn, and Alg. 1 chose "
-            "the graph by its check, so the fresh rollouts are the unbiased number)")
+        log(f"(Alg. 1's line-10 check of the same graph: {100 * checks[s['nodes'] - 1]:.0f}% on other starts drawn "
+            "from rho; Alg. 1 chose the graph by that check, so the fresh rollouts are the unbiased number)")
     a = s.get("root_alone")
     if a:
         log(f"node 0 alone from the same starts: success {100 * a['success_rate']:.0f}%, mean return "

@@ -3,11 +3,16 @@
 Tiny budgets, seeded, no wall-clock asserts. Run: pytest
 """
 import copy
+import csv
+import dataclasses
 import json
 import math
 import shlex
+import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -251,30 +256,6 @@ def test_eq3_stays_inside_the_zones_trust_region():
     task.trust_z = 25.0  # the plain answer passes the test: kept as it is, to the bit
     same, info = relay.solve_eq3(task, node)
     assert not info["trust_resolved"] and same.tobytes() == plain.tobytes()
-
-
-def test_eq3_step_stays_within_step_z_std_of_rho_k():
-    # the same V as above: the plain answer hangs (theta = pi) with x at the zone's edge -0.3,
-    # ||(s - mu_0) / sigma_0|| = ||(-1, pi / 0.8, 0, 0)|| = 4.05 std from the root's rho_0.
-    # With step_z 2 solve_eq3 re-solves, and the answer is the best point on that sphere:
-    # still in the zone, no velocity (it would only spend the step), theta part-way to pi.
-    task = relay.cartpole_task()
-    node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=0), t0=True, w=1.0)
-    V = relay.value_of_state(task, node)
-    node.v_bar = float(V(torch.tensor([-0.3, math.pi, 0.0, 0.0], dtype=torch.float64)).detach())
-    plain, _ = relay.solve_eq3(task, node)
-    step = lambda s: float(np.linalg.norm(task.difference(s, node.mu) / node.sigma))
-    assert step(plain) == pytest.approx(math.hypot(1.0, math.pi / 0.8), abs=1e-3)
-    task.step_z = 2.0
-    mu, info = relay.solve_eq3(task, node)
-    assert info["step_resolved"] and not info["trust_resolved"] and info["success"]
-    assert step(mu) == pytest.approx(2.0, abs=1e-4)
-    assert float(relay.step_constraint(task, node)(torch.as_tensor(mu))[0]) >= -1e-6
-    assert float(V(torch.as_tensor(mu)).detach()) >= node.v_bar - 1e-6
-    assert 0.5 < mu[1] < math.pi - 0.5 and np.allclose(mu[2:], 0.0, atol=1e-4)
-    task.step_z = 5.0  # the plain answer is within the bound: kept as it is, to the bit
-    same, info = relay.solve_eq3(task, node)
-    assert not info["step_resolved"] and same.tobytes() == plain.tobytes()
 
 
 def test_appendix_d_w_balances_the_two_terms():
@@ -547,24 +528,28 @@ def test_cli_evaluate_reproduces_its_numbers(tmp_path):
 
 
 # ------------------------------------------------------------------ a user's own gymnasium env
-def pendulum_task() -> relay.Task:
-    """The README's example: a Task for gymnasium's Pendulum-v1, an env this project did not write."""
-    def reset_to(env, state, seed=None):
-        env.reset(seed=seed)
-        env.unwrapped.state = np.array(state, dtype=np.float64)  # Pendulum's state is [theta, theta_dot]
-        return np.array([math.cos(state[0]), math.sin(state[0]), state[1]], np.float32)
+PENDULUM = HERE / "experiments" / "pendulum_task.py"
 
-    return relay.Task(
-        name="pendulum", make_env=lambda: gym.make("Pendulum-v1"),
-        obs_of_state=lambda s, xp=np: xp.stack([xp.cos(s[..., 0]), xp.sin(s[..., 0]), s[..., 1]], -1),
-        reset_to=reset_to,
-        mu_rho=np.array([math.pi, 0.0]), sigma_rho=np.array([0.1, 0.1]),
-        mu_rho0=np.zeros(2), sigma_rho0=np.array([0.3, 0.5]), sigma_node=np.array([0.3, 0.5]),
-        state_low=np.array([-4.0, -8.0]), state_high=np.array([4.0, 8.0]),
-        success=lambda obs, failed: bool(np.all(obs[-20:, 0] > 0.95)),
-        ppo=PPOConfig(n_envs=2, n_steps=64, epochs=2, hidden=(16, 16)),
-        root_steps=256, node_steps=256, node_eval_every=2, node_eval_episodes=2, eval_episodes=4,
-        threshold_samples=8, regression_episodes=2, max_nodes=2)
+
+def pendulum_task(**changes) -> relay.Task:
+    """The README's example (experiments/pendulum_task.py, a Task for gymnasium's Pendulum-v1,
+    an env this project did not write), with a tiny budget."""
+    tiny = dict(ppo=PPOConfig(n_envs=2, n_steps=64, epochs=2, hidden=(16, 16)), root_steps=256, node_steps=256,
+                node_eval_every=2, node_eval_episodes=2, eval_episodes=4, threshold_samples=8,
+                regression_episodes=2, max_nodes=2)
+    return dataclasses.replace(relay.get_task(str(PENDULUM)), **{**tiny, **changes})
+
+
+def test_the_readmes_own_task_example_is_the_file_the_tests_train():
+    text = (HERE / "README.md").read_text()
+    assert "```python\n" + PENDULUM.read_text() + "```" in text
+
+
+def test_a_task_whose_returns_are_below_zero_is_refused_before_its_child_trains(tmp_path):
+    raw = pendulum_task(make_env=lambda **kw: gym.make("Pendulum-v1", **kw), success_target=2.0)  # r in [-16.3, 0]
+    with pytest.raises(relay.RelayError, match="needs returns above 0.*shift the task's rewards up"):
+        relay.learn_relay_networks(raw, tmp_path, seed=0, log=lambda *_: None)
+    assert len(relay.load_graph(raw, tmp_path)) == 1  # the root is kept; no child trained on a penalty
 
 
 def test_a_task_for_a_gymnasium_env_we_did_not_write(tmp_path):
@@ -1089,27 +1074,21 @@ def test_a_node_without_progress_stops_after_patience_checks():
     node = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lines.append)
     assert node.samples == 128 * 3  # best at the first check, then 2 checks without a better one
     assert any("no better chain success for 2 checks" in l for l in lines)
-    task.root_patience = False  # the root then trains to its bar or its whole budget
+    task.patience = None  # without patience the node trains to its bar or its whole budget
     node = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
     assert node.samples == 128 * 10
 
 
-def test_the_root_is_done_at_its_own_bar():
-    def half():  # one of each check's 2 episodes succeeds: 50 % at every check
-        calls = {"n": 0}
+def test_a_node_is_done_after_two_checks_in_a_row_at_its_bar():
+    calls = {"n": 0}
 
-        def success(obs, failed):
-            calls["n"] += 1
-            return calls["n"] % 2 == 1
-        return success
-    samples = {}
-    for root_success in (None, 0.95):
-        task = small_task(success=half(), node_eval_every=1, root_steps=128 * 6, node_success=0.5,
-                          root_success=root_success)
-        samples[root_success] = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0,
-                                                 log=lambda *_: None).samples
-    assert samples[None] == 128 * 2  # node_success: done after two checks at 50 %
-    assert samples[0.95] == 128 * 6  # the root's own bar is never met: its whole budget
+    def half(obs, failed):  # one of each check's 2 episodes succeeds: 50 % at every check
+        calls["n"] += 1
+        return calls["n"] % 2 == 1
+    for bar, updates in ((0.5, 2), (0.95, 6)):  # 50 % twice in a row meets 0.5; 0.95 is never met: the whole budget
+        task = small_task(success=half, node_eval_every=1, root_steps=128 * 6, node_success=bar)
+        node = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
+        assert (node.samples, node.done) == (128 * updates, bar == 0.5)
 
 
 def test_patience_counts_from_min_steps_on():
@@ -1150,7 +1129,7 @@ def test_handover_regression_refits_the_parent_while_the_child_trains(tmp_path):
 
 
 def test_alg1_hands_out_the_graph_with_the_best_check_and_stops_after_nodes_that_make_it_worse():
-    assert relay.best_graph_size([0.82, 0.85, 0.0, 0.0]) == 2  # walker-push, session 2
+    assert relay.best_graph_size([0.82, 0.85, 0.0, 0.0]) == 2  # a weak deep node: 82 %, 85 %, then 0 %
     assert relay.best_graph_size([0.0, 0.0, 0.98]) == 3 and relay.best_graph_size([0.0, 0.0, 0.0]) == 1
     assert relay.best_graph_size([None, 0.5, 0.5]) == 2  # an unrecorded check loses; ties go to the smaller graph
     assert relay.stalled([0.82, 0.85, 0.0, 0.0], 2) and not relay.stalled([0.82, 0.85, 0.0], 2)
@@ -1541,7 +1520,7 @@ def test_the_summary_gives_alg1s_own_check_beside_the_fresh_evaluation_and_why_t
     lines = []
     relay.print_summary(s, lines.append)
     assert any("1 node," in l and "98% over 100 fresh rollouts" in l for l in lines)  # "1 node", not "1 nodes"
-    assert any("line-10 check of the same graph" in l and "97%" in l and "starts drawn" in l for l in lines)
+    assert any("line-10 check of the same graph: 97% on other starts" in l and "unbiased" in l for l in lines)
 
 
 def test_library_training_runs_torch_on_one_thread_as_the_cli_does(tmp_path):
@@ -1654,3 +1633,199 @@ def test_the_readme_states_the_node_bars_the_tasks_use():
     assert f"default {default}" in bullet and f"cartpole sets {relay.cartpole_task().node_success}" in bullet
     assert {relay.TASKS[t]().node_success for t in ("hopper", "walker", "walker-push", "humanoid")} == {0.8}
     assert "the robots 0.8" in bullet
+
+
+# ------------------------------------------------------------------ seed sweeps (experiments/seeds.py): real subprocesses
+SEEDS = HERE / "experiments" / "seeds.py"
+TINY_SWEEP_TASK = '''
+import relay
+from ppo import PPOConfig
+
+def task():
+    t = relay.cartpole_task()
+    t.name = "tiny"
+    t.ppo = PPOConfig(n_envs=2, n_steps=64, epochs=2, minibatch=64, hidden=(16, 16))
+    for k, v in dict(root_steps=256, node_steps=256, node_eval_every=2, node_eval_episodes=2, eval_episodes=4,
+                     threshold_samples=8, regression_episodes=2, max_nodes=2).items():
+        setattr(t, k, v)
+    return t
+'''
+KEYS = ("samples", "success_rate", "mean_return", "nodes", "trained_nodes")
+
+
+def default_sigint():  # a shell's background job inherits SIGINT ignored; Ctrl-C needs Python's handler
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def run_seeds(*args, cwd=HERE, **popen):
+    cmd = [sys.executable, str(SEEDS), *map(str, args)]
+    if popen:
+        return subprocess.Popen(cmd, cwd=cwd, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, **popen)
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+def summary(folder: Path) -> dict:
+    return json.loads((folder / "summary.json").read_text())
+
+
+def stamps(folder: Path) -> dict:
+    """Every file under folder with its mtime and size: what training would change."""
+    return {str(f.relative_to(folder)): (f.stat().st_mtime_ns, f.stat().st_size) for f in folder.rglob("*")
+            if f.is_file()}
+
+
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory):
+    """One sweep of seeds 0,1 with --workers 2, and the single run of seed 0 a user would type
+    (both at once: they are independent processes)."""
+    d = tmp_path_factory.mktemp("sweep")
+    (d / "tiny.py").write_text(TINY_SWEEP_TASK)
+    single = subprocess.Popen([sys.executable, str(HERE / "relay.py"), "tiny.py", "--seed", "0", "--out", "other"],
+                              cwd=d, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    r = run_seeds(d / "tiny.py", "--seeds", "0,1", "--workers", "2", "--out", d / "sweep")
+    _, err = single.communicate(timeout=600)
+    assert single.returncode == 0, err
+    assert r.returncode == 0, r.stdout + r.stderr
+    return d, r
+
+
+def test_workers_sweep_equals_single_runs(swept):
+    d, r = swept
+    out = d / "sweep"
+    for name in ("seed0", "seed1", "seed0.log", "seed1.log", "seeds.csv", "seeds.md", "seeds.png"):
+        assert (out / name).exists(), name
+    single, s0 = summary(d / "other"), summary(out / "seed0")
+    assert {k: s0[k] for k in KEYS} == {k: single[k] for k in KEYS}
+    assert s0["seed"] == 0 and summary(out / "seed1")["seed"] == 1
+    assert summary(out / "seed1")["mean_return"] != s0["mean_return"]  # the seed reached relay.py
+    first = (out / "seed0.log").read_text().splitlines()[0]  # the logged command is the user's command
+    assert first.endswith(f"relay.py {d / 'tiny.py'} --seed 0 --out {out / 'seed0'}")
+    rows = list(csv.DictReader(open(out / "seeds.csv")))
+    assert [int(x["seed"]) for x in rows] == [0, 1]
+    for row in rows:
+        s = summary(out / f"seed{row['seed']}")
+        assert (int(row["samples"]), float(row["success"]), float(row["mean_return"]), int(row["nodes"])) == \
+               (s["samples"], s["success_rate"], s["mean_return"], s["nodes"])
+        assert row["wall_from"] == "wall_seconds" and float(row["wall_s"]) == s["wall_seconds"]
+    assert "seed 0 finished:" in r.stdout and "(2 of 2 done)" in r.stdout
+    md = (out / "seeds.md").read_text()
+    assert md in r.stdout  # the printed table is the file
+    assert "task tiny: 2 seed(s) run" in md and "success target 95%" in md
+
+
+def test_resume_skips_finished_and_resumes_interrupted(swept, tmp_path):
+    d, _ = swept
+    out = tmp_path / "sweep"
+    shutil.copytree(d / "sweep", out)
+    before = stamps(out / "seed0")
+    log0 = (out / "seed0.log").read_text()
+    # seed 1 as if interrupted while training its last node: no summary, the graph one node short
+    (out / "seed1" / "summary.json").unlink()
+    g = json.loads((out / "seed1" / "graph.json").read_text())
+    g["nodes"] = g["nodes"][:-1]
+    (out / "seed1" / "graph.json").write_text(json.dumps(g))
+    r = run_seeds(d / "tiny.py", "--seeds", "0,1", "--workers", "2", "--out", out)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "1 finished earlier (skipped), 1 to resume, 0 to run" in r.stdout
+    assert stamps(out / "seed0") == before and (out / "seed0.log").read_text() == log0  # not retrained
+    log1 = (out / "seed1.log").read_text()
+    assert f"--out {out / 'seed1'} --resume\n" in log1
+    assert f"resuming from {len(g['nodes'])} finished node(s)" in log1
+    s1, whole = summary(out / "seed1"), summary(d / "sweep" / "seed1")
+    assert s1["wall_seconds"] is None
+    assert {k: s1[k] for k in KEYS} == {k: whole[k] for k in KEYS}  # every node has its own seed (relay.node_seed)
+    row = {x["seed"]: x for x in csv.DictReader(open(out / "seeds.csv"))}["1"]
+    assert row["wall_from"] == "node_seconds" and float(row["wall_s"]) == s1["node_seconds"]
+
+
+def test_failed_seeds_are_reported_and_the_sweep_goes_on(swept, tmp_path):
+    d, _ = swept
+    out = tmp_path / "sweep"
+    shutil.copytree(d / "sweep", out)
+    shutil.copytree(out / "seed1", out / "seed2")
+    for s in (1, 2):  # interrupted runs whose graph.json is broken: relay.py --resume exits 2
+        (out / f"seed{s}" / "summary.json").unlink()
+        (out / f"seed{s}" / "graph.json").write_text("{")
+    r = run_seeds(d / "tiny.py", "--seeds", "0-2", "--workers", "1", "--out", out)
+    assert r.returncode == 1, r.stdout + r.stderr
+    for s in (1, 2):
+        assert f"seed {s} FAILED (exit 2): relay.py: error: {out / f'seed{s}' / 'graph.json'}: corrupt graph file" \
+               in r.stdout
+    assert "2 seed(s) failed: 1, 2" in r.stderr
+    md = (out / "seeds.md").read_text()
+    assert [ln.split("|")[1].strip() for ln in md.splitlines()[2:] if ln.startswith("|")] == ["0"]
+    assert "no result for seed(s) 1, 2" in md
+
+
+def test_ctrl_c_stops_the_children(swept, tmp_path):
+    d, _ = swept
+    out = tmp_path / "sweep"
+    p = run_seeds(d / "tiny.py", "--seeds", "0-3", "--workers", "2", "--out", out, preexec_fn=default_sigint)
+    deadline = time.time() + 120
+    while not ((out / "seed0.log").exists() and (out / "seed0.log").stat().st_size) and time.time() < deadline:
+        time.sleep(0.1)
+    time.sleep(1)  # the children are importing (seconds): far from a result
+    p.send_signal(signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 130, stdout + stderr
+    assert len(stderr.strip().splitlines()) == 1 and "run the same command" in stderr
+    assert not any((out / f"seed{s}" / "summary.json").exists() for s in range(4))
+    assert not (out / "seed2.log").exists()  # no new job started after Ctrl-C
+    assert (out / "seed0.log").read_text().rstrip().endswith("[relay.py ended by signal SIGTERM]")
+    alive = []
+    for c in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            alive += [c] if str(out).encode() in c.read_bytes() else []
+        except OSError:
+            pass
+    assert not alive
+
+
+@pytest.mark.parametrize("args", [["--seeds", "x"], ["--seeds", "5-2"], ["--seeds", "1-"], ["nosuch", "--seeds", "0"],
+                                  ["--seeds", "0", "--", "--seed", "3"], ["--workers", "0", "--seeds", "0"]])
+def test_bad_input_one_line_exit_2(args, tmp_path):
+    r = run_seeds(*([] if args[0] == "nosuch" else ["cartpole"]), "--out", tmp_path / "x", *args)
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and r.stderr.startswith("seeds.py: error:"), r.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def test_ray_missing_is_one_line(tmp_path):
+    code = ("import runpy, sys; sys.modules['ray'] = None; "  # as if ray were not installed
+            f"sys.argv = ['seeds.py', 'cartpole', '--seeds', '0', '--ray', '--out', {str(tmp_path / 'x')!r}]; "
+            f"runpy.run_path({str(SEEDS)!r}, run_name='__main__')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=HERE, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip() == 'seeds.py: error: --ray needs ray: pip install -e ".[cluster]"'
+
+
+def test_ray_equals_workers(swept, tmp_path):
+    pytest.importorskip("ray")
+    d, _ = swept
+    r = run_seeds(d / "tiny.py", "--seeds", "0,1", "--ray", "--workers", "2", "--out", tmp_path / "ray")
+    assert r.returncode == 0, r.stdout + r.stderr
+    for s in (0, 1):
+        a, b = summary(tmp_path / "ray" / f"seed{s}"), summary(d / "sweep" / f"seed{s}")
+        assert {k: a[k] for k in KEYS} == {k: b[k] for k in KEYS}
+    assert (tmp_path / "ray" / "seeds.csv").exists() and "seed 1 finished:" in r.stdout
+
+
+def test_table_only_trains_nothing(swept, tmp_path):
+    d, _ = swept
+    out = tmp_path / "sweep"
+    shutil.copytree(d / "sweep", out)
+    for ext in ("csv", "md", "png"):
+        (out / f"seeds.{ext}").unlink()
+    before = {s: stamps(out / f"seed{s}") for s in (0, 1)}
+    logs = {s: (out / f"seed{s}.log").read_text() for s in (0, 1)}
+    r = run_seeds(d / "tiny.py", "--table-only", "--out", out, "--table", tmp_path / "docs" / "tiny_seeds")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert {s: stamps(out / f"seed{s}") for s in (0, 1)} == before
+    assert {s: (out / f"seed{s}.log").read_text() for s in (0, 1)} == logs
+    for ext in ("csv", "md"):  # the tables are a function of the summaries
+        assert (out / f"seeds.{ext}").read_text() == (d / "sweep" / f"seeds.{ext}").read_text()
+        assert (tmp_path / "docs" / f"tiny_seeds.{ext}").read_text() == (out / f"seeds.{ext}").read_text()
+    assert (out / "seeds.png").exists() and (tmp_path / "docs" / "tiny_seeds.png").exists()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    r = run_seeds(d / "tiny.py", "--table-only", "--out", empty)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1

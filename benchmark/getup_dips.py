@@ -1,9 +1,9 @@
-"""The walker's success rules side by side (README, walker from supine, sessions 10 and 11).
+"""The walker's success rules side by side (README, walker from supine).
 
 Evaluates a finished run's handed-out graph on the 100 evaluation starts that `--evaluate` and
 the summary use (seed + 7) and prints: the reported success (task.success: up once the torso
-stays inside the root's bounds for 0.2 s, session 11), the strict first-touch success (sessions
-4-10: the first moment inside the bounds is "up"), the node checks'
+stays inside the root's bounds for 0.2 s), the strict first-touch success (the first moment
+inside the bounds is "up"), the node checks'
 success (`relay.robot_recovered`: ends up and walking, falls before that allowed), the strict
 success with dips out of the root's bounds of at most 0.2 s after the torso first got in
 allowed, how many of the episodes that only the settle rule counts left the bounds before the

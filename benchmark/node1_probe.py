@@ -1,4 +1,4 @@
-"""Probe (README, walker from supine, session 10): train node 1 of a finished walker run from
+"""Probe (README, walker from supine): train node 1 of a finished walker run from
 its saved pristine root (RUN/best) and its rho_1 (RUN/graph.json) for a few PPO updates, and
 print per update how many episodes ended, how many by hand-over, and how many steps after the
 start those hand-overs came; first, the share of rho_1's starts already inside V_0's zone.
