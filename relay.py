@@ -25,12 +25,18 @@ which is what Eq. 3, Eq. 4 and Alg. 3 compare against.
 """
 from __future__ import annotations
 
+import os
+
+for _blas in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    # BLAS on one thread, set before numpy loads it: SLSQP's Eq. 3 answer differs in its last
+    # bits with the thread count, and a seed then trains another graph on another machine
+    os.environ.setdefault(_blas, "1")
+
 import argparse
 import copy
 import functools
 import json
 import math
-import os
 import shlex
 import shutil
 import sys

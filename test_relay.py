@@ -7,6 +7,7 @@ import csv
 import dataclasses
 import json
 import math
+import os
 import shlex
 import shutil
 import signal
@@ -1829,3 +1830,15 @@ def test_table_only_trains_nothing(swept, tmp_path):
     empty.mkdir()
     r = run_seeds(d / "tiny.py", "--table-only", "--out", empty)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_relay_runs_blas_on_one_thread_unless_the_user_says_otherwise():
+    # SLSQP's Eq. 3 answer differs in its last bits with BLAS's thread count, and then a seed
+    # trains another graph: relay sets one thread before numpy loads BLAS, as a default
+    code = "import os, relay; print(os.environ['OPENBLAS_NUM_THREADS'], os.environ['OMP_NUM_THREADS'])"
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=HERE, env=env).stdout
+    assert out.split() == ["1", "1"]
+    env["OMP_NUM_THREADS"] = "2"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=HERE, env=env).stdout
+    assert out.split() == ["1", "2"]
