@@ -197,6 +197,24 @@ def test_compute_threshold_labels_by_mean_return_of_unfailed_rollouts():
     assert np.mean((v > v_bar) == info["good"]) == pytest.approx(best)
 
 
+def test_alg3_r_bar_is_the_mean_return_of_the_rollouts_that_did_not_fail():
+    # a child (no T_0) doing nothing under a hanging pole: a start with |x_dot| > 0.25 m/s rolls
+    # the cart off the 2 m half-track within the 8 s (a failure), a slower one does not
+    task = small_task(threshold_samples=16)
+    parent = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), v_bar=math.inf, t0=True)
+    child = relay.Node(np.array([0.0, math.pi, 0.0, 0.0]), np.array([0.0, 0.0, 0.3, 0.0]), 0,
+                       value_agent(5, 1, feature=3))
+    graph = [parent, child]
+    th = relay.compute_threshold(task, graph, 1, seed=0)
+    drawn = task.sample_states(child.mu, math.sqrt(1.5) * child.sigma, 16, np.random.default_rng(0))
+    np.testing.assert_array_equal(th["starts"], drawn)  # line 3: M starts from N(mu_k, 1.5 Sigma_k)
+    ro = relay._rollouts(task, graph, th["starts"], 0, 1, single_node=True)
+    assert 0 < ro.failed.sum() < len(ro.failed)  # both kinds of rollout
+    assert th["R_bar"] == pytest.approx(ro.discounted[~ro.failed].mean())  # line 6: the unfailed ones only
+    assert th["R_bar"] != pytest.approx(ro.discounted.mean())
+    np.testing.assert_array_equal(th["good"], ro.discounted > th["R_bar"])  # lines 7-13
+
+
 # ------------------------------------------------------------------ Eq. 3 next rho by SLSQP
 def test_eq3_slsqp_satisfies_constraints_and_lowers_the_objective():
     # analytic V: high near the origin; good zone V >= 6 is the ball |s| <= 2; mu_rho far away

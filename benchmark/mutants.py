@@ -1,0 +1,181 @@
+"""Mutation check: does the test suite catch a wrong algorithm?
+
+Each mutant below is one named wrong version of a line of relay.py (the paper's claim it
+breaks, the line as it is, the line as the mutant has it). For every mutant the script copies
+the project into a temporary folder, applies the mutant there (the working tree is never
+touched), and runs pytest: first the tests of the claim (`-k` of the mutant), then, with
+--full, the whole suite for a mutant those left alive. It prints a table, mutant -> the first
+test that failed, or SURVIVED, and writes benchmark/results/mutants.{csv,json}.
+
+    python benchmark/mutants.py                 # every mutant, its claim's tests
+    python benchmark/mutants.py --full          # and the whole suite for survivors
+    python benchmark/mutants.py --only alg3_rbar_all,eq4_undiscounted
+    python benchmark/mutants.py --list
+
+A mutant whose line is not found (the code moved on) is reported as STALE, not as killed.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+COPY = ["relay.py", "envs.py", "ppo.py", "test_relay.py", "README.md", "pyproject.toml", "experiments"]
+
+# name, claim (paper), the line as it is, the mutant's line, the claim's tests (pytest -k)
+MUTANTS = [
+    ("alg3_rbar_all", "Alg. 3 line 6: R-bar is the mean return of the rollouts that did not fail",
+     "R_bar = R[~ro.failed].mean() if not ro.failed.all() else R.mean()", "R_bar = R.mean()",
+     "compute_threshold or alg3"),
+    ("eq4_undiscounted", "Eq. 4: the bonus is discounted, alpha gamma^t_f g(s_tf)",
+     "disc[i] += gamma ** t * bonus[i]", "disc[i] += bonus[i]", "bonus or discounted"),
+    ("regression_no_bootstrap", "the extra value regression bootstraps a time-limit cut with V",
+     "g = 0.0 if failed or handed else float(value(node, obs[-1:])[0])", "g = 0.0", "regression_targets"),
+    ("alg3_sigma", "Alg. 3 line 3: starts from N(mu_k, 1.5 Sigma_k)",
+     "math.sqrt(1.5) * node.sigma, task.threshold_samples", "node.sigma, task.threshold_samples",
+     "compute_threshold or alg3"),
+    ("alg1_rho_is_mu_rho", "Alg. 1 line 12: rho_{k+1}'s mean is Eq. 3's answer",
+     "train_node_tries(task, graph, mu, task.sigma_node, k,", "train_node_tries(task, graph, task.mu_rho, "
+     "task.sigma_node, k,", "eq3_answer or alg1"),
+    ("confusion_before_is_after", "Fig. 3c/d: 'before' is V before the extra regression",
+     "v_net_after, node.agent.v = node.agent.v, v_net_before", "v_net_after = node.agent.v", "confusion"),
+    ("cl_reversed", "CL trains rho_0, ..., rho_K in that order",
+     "    for k, node in enumerate(auto):\n        stage = []", "    for k, node in enumerate(auto[::-1]):\n"
+     "        stage = []", "cl_"),
+    ("alg1_parent_root", "Alg. 1 line 17: node k+1's edge goes to node k",
+     "train_node_tries(task, graph, mu, task.sigma_node, k,", "train_node_tries(task, graph, mu, task.sigma_node, 0,",
+     "alg1"),
+    ("threshold_tie_low", "ties in accuracy go to the highest (most conservative) threshold",
+     "correct[valid].max()))[-1])", "correct[valid].max()))[0])", "threshold"),
+    ("eq3_v_constraint_sign", "Eq. 3: V_k(s) >= V-bar_k", "(V(s) - v_bar) / scale)", "(v_bar - V(s)) / scale)",
+     "eq3"),
+    ("eq3_c_sign", "Eq. 3: C(s) >= 0", "c_fn = with_grad(lambda s: constraint(s, torch))",
+     "c_fn = with_grad(lambda s: -constraint(s, torch))", "eq3"),
+    ("handover_direction", "execution hands over to the parent where V_parent > V-bar_parent",
+     "good = in_zone(task, graph[p], obs[idx])[0]", "good = ~in_zone(task, graph[p], obs[idx])[0]",
+     "handover or hand_over"),
+    ("start_lowest_v", "execution starts at the node of highest V",
+     "return first[np.argmax(np.stack([value(graph[k], obs) for k in first]), axis=0)]",
+     "return first[np.argmin(np.stack([value(graph[k], obs) for k in first]), axis=0)]", "highest_value"),
+    ("kl_log_sign", "Alg. 2: D_KL of two Gaussians", "- 1.0 - np.log(r)))", "- 1.0 + np.log(r)))", "kl"),
+    ("merge_eps_direction", "Alg. 2 line 16: merge when D_KL < epsilon", "near[1] < task.merge_epsilon",
+     "near[1] > task.merge_epsilon", "merge"),
+    ("merge_edge_from_rho", "Alg. 2: a merge edge starts from the rho of the node merged into",
+     "train_node_tries(task, graph, graph[j].mu, graph[j].sigma, k,", "train_node_tries(task, graph, mu, "
+     "task.sigma_node, k,", "merge"),
+    ("nr_min", "NR executes the policy of the highest V", "active = np.argmax(np.stack([value(n, obs) for n in graph]),",
+     "active = np.argmin(np.stack([value(n, obs) for n in graph]),", "nr_"),
+    ("one_samples_handed", "ONE trains with the samples of the whole relay graph",
+     "train_one(task, sum(n.samples for n in auto_trained)", "train_one(task, sum(n.samples for n in auto)",
+     "comparison_counts or every_sample"),
+    ("one_neurons", "ONE has as many neurons as all relay policies", "round(h * len(graph) * fraction)",
+     "round(h * fraction)", "hidden_neurons"),
+    ("eq4_no_alpha", "Eq. 4: the bonus is alpha * V_parent", "np.where(handed, task.alpha * v, 0.0)",
+     "np.where(handed, v, 0.0)", "bonus"),
+    ("t0_not_failure", "T_0's extra condition ends the root's rollout as a failure",
+     "failed |= ended  # T_0's extra condition is a failure", "handed |= ended  # mutant", "t0 or T_0 or root_hook"),
+    ("w_no_distance", "Appendix D: w balances V against ||mu_k - mu_rho||^2",
+     "float(np.mean(np.abs(v_good))) / max(d2, 1e-8)", "float(np.mean(np.abs(v_good)))", "appendix_d"),
+    ("kl_no_wrap", "Alg. 2's KL compares angles wrapped",
+     "d = task.difference(np.asarray(mu0, float), np.asarray(mu1, float))",
+     "d = np.asarray(mu0, float) - np.asarray(mu1, float)", "kl or wrap"),
+    ("failure_pays_bonus", "Eq. 4: a rollout ended by failure gets no relay bonus",
+     "ended &= stepped & ~failed  # a failure pays no relay bonus", "ended &= stepped", "bonus"),
+    ("eq3_worst_start", "Eq. 3's argmin is global: the best feasible of the multistart answers",
+     "if best is None or key < best[0]:", "if best is None or key > best[0]:", "eq3"),
+    ("keep_last_policy", "a node not done keeps its best-checked policy",
+     'kept = last if node.done and last["update"] == last["final"] else best', "kept = last",
+     "best_checked or keeps_its_best"),
+]
+
+
+def apply(root: Path, old: str, new: str) -> bool:
+    path = root / "relay.py"
+    text = path.read_text()
+    if text.count(old) < 1:
+        return False
+    path.write_text(text.replace(old, new, 1))
+    return True
+
+
+def first_failure(output: str) -> str | None:
+    m = re.search(r"^FAILED (\S+)", output, re.M) or re.search(r"^ERROR (\S+)", output, re.M)
+    return m.group(1).split("::")[-1] if m else None
+
+
+def run_tests(root: Path, k: str | None, timeout: int) -> tuple[str | None, str]:
+    """(the first failing test or None, the pytest exit status as a word)."""
+    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-rfE", "-p", "no:cacheprovider", "test_relay.py"]
+    if k:
+        cmd += ["-k", k]
+    try:
+        p = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return "(timeout)", "timeout"
+    if p.returncode == 5:
+        return None, "no tests selected"
+    return first_failure(p.stdout + p.stderr) if p.returncode else None, "passed" if p.returncode == 0 else "failed"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog="\n".join(__doc__.splitlines()[9:13]),
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--only", help="comma-separated mutant names")
+    p.add_argument("--full", action="store_true", help="run the whole suite for a mutant its claim's tests miss")
+    p.add_argument("--list", action="store_true", help="list the mutants and exit")
+    p.add_argument("--timeout", type=int, default=900, help="seconds per pytest run (default 900)")
+    p.add_argument("--out", type=Path, default=REPO / "benchmark" / "results" / "mutants")
+    args = p.parse_args(argv)
+    mutants = MUTANTS
+    if args.only:
+        names = set(args.only.split(","))
+        unknown = names - {m[0] for m in MUTANTS}
+        if unknown:
+            print(f"mutants.py: error: unknown mutant(s) {sorted(unknown)}", file=sys.stderr)
+            return 2
+        mutants = [m for m in MUTANTS if m[0] in names]
+    if args.list:
+        for name, claim, *_ in mutants:
+            print(f"{name:28s} {claim}")
+        return 0
+    rows = []
+    for name, claim, old, new, k in mutants:
+        t0 = time.perf_counter()
+        with tempfile.TemporaryDirectory() as tmp:
+            root = Path(tmp)
+            for f in COPY:
+                (shutil.copytree if (REPO / f).is_dir() else shutil.copy)(REPO / f, root / f)
+            if not apply(root, old, new):
+                killer, how = None, "STALE"
+            else:
+                killer, how = run_tests(root, k, args.timeout)
+                how = "claim" if killer else how
+                if killer is None and args.full:
+                    killer, how = run_tests(root, None, args.timeout)
+                    how = "suite" if killer else how
+        verdict = killer or ("STALE" if how == "STALE" else "SURVIVED")
+        rows.append({"mutant": name, "claim": claim, "killed_by": verdict, "by": how,
+                     "seconds": round(time.perf_counter() - t0, 1)})
+        print(f"{name:28s} {verdict:70s} ({how}, {rows[-1]['seconds']:.0f} s)", flush=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    with open(args.out.with_suffix(".csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    args.out.with_suffix(".json").write_text(json.dumps(rows, indent=1))
+    survived = [r["mutant"] for r in rows if r["killed_by"] in ("SURVIVED", "STALE")]
+    print(f"\n{len(rows) - len(survived)} of {len(rows)} mutants killed"
+          + (f"; survived or stale: {', '.join(survived)}" if survived else ""))
+    return 1 if survived else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
