@@ -1555,18 +1555,23 @@ def test_library_training_runs_torch_on_one_thread_as_the_cli_does(tmp_path):
 
 
 # ------------------------------------------------------------------ CLI: bad input is one line, exit 2, nothing lost
-TINY_TASK = '''
+TINY_TASK_BASE = '''
 from pathlib import Path
 import relay
 from ppo import PPOConfig
 
-def task():
+def tiny(**changes):
     t = relay.cartpole_task()
     t.name = "tiny"
     t.ppo = PPOConfig(n_envs=2, n_steps=64, epochs=2, minibatch=64, hidden=(16, 16))
     for k, v in dict(root_steps=256, node_steps=256, node_eval_every=2, node_eval_episodes=2, eval_episodes=4,
-                     threshold_samples=8, regression_episodes=2, max_nodes=2, success_target=2.0).items():
+                     threshold_samples=8, regression_episodes=2, max_nodes=2, **changes).items():
         setattr(t, k, v)
+    return t
+'''
+TINY_TASK = TINY_TASK_BASE + '''
+def task():
+    t = tiny(success_target=2.0)
     flag, out = Path(__file__).with_suffix(".interrupt"), Path(__file__).parent / "run"
     success = t.success
 
@@ -1656,19 +1661,7 @@ def test_the_readme_states_the_node_bars_the_tasks_use():
 
 # ------------------------------------------------------------------ seed sweeps (experiments/seeds.py): real subprocesses
 SEEDS = HERE / "experiments" / "seeds.py"
-TINY_SWEEP_TASK = '''
-import relay
-from ppo import PPOConfig
-
-def task():
-    t = relay.cartpole_task()
-    t.name = "tiny"
-    t.ppo = PPOConfig(n_envs=2, n_steps=64, epochs=2, minibatch=64, hidden=(16, 16))
-    for k, v in dict(root_steps=256, node_steps=256, node_eval_every=2, node_eval_episodes=2, eval_episodes=4,
-                     threshold_samples=8, regression_episodes=2, max_nodes=2).items():
-        setattr(t, k, v)
-    return t
-'''
+TINY_SWEEP_TASK = TINY_TASK_BASE + "\ndef task():\n    return tiny()\n"
 KEYS = ("samples", "success_rate", "mean_return", "nodes", "trained_nodes")
 
 
