@@ -121,8 +121,7 @@ class Task:
     min_steps: int = 0  # no early stop of a node before this many samples
     patience: int | None = None  # also stop a node after this many checks without a better chain success (from min_steps on)
     confusion_episodes: int = 0  # > 0: record Fig. 3c/d confusion matrices for every node (extra rollouts)
-    trust_z: float | None = None  # zones and Eq. 3 (solve_eq3) hold only states within this many std of the node's data
-    handover_regression: bool = False  # our addition: refit V_parent on the child's hand-over states at every check
+    trust_z: float = 4.0  # our addition: zones and Eq. 3 (solve_eq3) hold only states within this many std of the node's data
     distance: Callable[[np.ndarray], float] | None = None  # forward distance of an episode (T+1, obs_dim), reported
     time_up: Callable[[np.ndarray], float] | None = None  # longest time on its feet in an episode (T+1, obs_dim), reported
     subtasks: list[Subtask] | None = None  # MANUAL mode: the nodes, in training order
@@ -306,7 +305,6 @@ def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
         success=robot_success(cls), distance=robot_forward_distance(cls), time_up=robot_time_up(cls),
         obs_names=obs_names,
         root_steps=600_000, node_steps=1_500_000, min_steps=300_000, patience=6, node_success=0.8, node_eval_every=25,
-        trust_z=4.0, handover_regression=True,
         node_eval_episodes=16, max_nodes=5, success_target=0.8,
     )
     lean = np.zeros(len(starts["standing"]))
@@ -415,8 +413,8 @@ def in_zone(task: Task, node: Node, obs: np.ndarray) -> tuple[np.ndarray, np.nda
 
     Two refinements, both because V_k is only known where pi_k has been: a state where
     the root's own T_0 would end its episode is outside the root's zone (the value of a
-    terminal state is 0); and, with task.trust_z set, so is a state with any observation
-    entry more than trust_z standard deviations from the mean of what node k trained on
+    terminal state is 0); and (our addition, every task) so is a state with any observation
+    entry more than task.trust_z standard deviations from the mean of what node k trained on
     (its observation normaliser). Without the second, children learn to hand over in states
     V_parent overrates, far outside what the parent ever saw.
     """
@@ -424,8 +422,7 @@ def in_zone(task: Task, node: Node, obs: np.ndarray) -> tuple[np.ndarray, np.nda
     zone = v > node.v_bar
     if _uses_t0(node) and task.root_termination is not None:
         zone &= ~np.asarray(task.root_termination(obs), bool)
-    if task.trust_z is not None:
-        zone &= np.abs(obs_z(node, obs)).max(-1) <= task.trust_z
+    zone &= np.abs(obs_z(node, obs)).max(-1) <= task.trust_z
     return zone, v
 
 
@@ -802,13 +799,10 @@ def next_mu_rho(V: Callable[[torch.Tensor], torch.Tensor], v_bar: float, x0: np.
     return res.x, info
 
 
-def trust_constraint(task: Task, node: Node) -> Callable | None:
-    """The zone's trust test of `in_zone` as C(s) >= 0 for Eq. 3 (None without
-    task.trust_z): every observation entry within trust_z std of what node k trained on,
-    2 * obs_dim linear constraints trust_z -/+ z(s) >= 0."""
-    if task.trust_z is None:
-        return None
-
+def trust_constraint(task: Task, node: Node) -> Callable:
+    """The zone's trust test of `in_zone` as C(s) >= 0 for Eq. 3: every observation entry
+    within task.trust_z std of what node k trained on, 2 * obs_dim linear constraints
+    trust_z -/+ z(s) >= 0."""
     def constraint(s, xp=torch):
         z = obs_z(node, task.obs_of_state(s, xp), xp)
         return torch.cat([task.trust_z - z, task.trust_z + z])
@@ -819,9 +813,8 @@ def solve_eq3(task: Task, node: Node) -> tuple[np.ndarray, dict]:
     """Alg. 1 line 12: mu_rho_{k+1} by Eq. 3 over node k's good zone, searched from
     `eq3_starts`, under the task's C(s) and state box.
 
-    Eq. 3's "V_k(s) >= V-bar_k" stands for "s is in node k's zone", so with task.trust_z
-    the answer must also pass the zone's trust test (`trust_constraint`): V_k is only known
-    where pi_k has been, and a walker root trained standing rated lying flat (11.9 std from
+    Eq. 3's "V_k(s) >= V-bar_k" stands for "s is in node k's zone", so the answer must also
+    pass the zone's trust test (`trust_constraint`): V_k is only known where pi_k has been, and a walker root trained standing rated lying flat (11.9 std from
     its data) at V-bar_0, where its zone never holds a state. We solve with C(s) first and
     again with the trust test added only when that answer fails it: a constraint the argmin
     already meets leaves it where it is."""
@@ -830,7 +823,7 @@ def solve_eq3(task: Task, node: Node) -> tuple[np.ndarray, dict]:
                               difference=task.difference)
     mu, info = solve(constraint=task.constraint)
     trust = trust_constraint(task, node)
-    info["trust_resolved"] = trust is not None and float(trust(torch.as_tensor(mu)).min()) < 0.0
+    info["trust_resolved"] = float(trust(torch.as_tensor(mu)).min()) < 0.0
     if info["trust_resolved"]:
         parts = [c for c in (task.constraint, trust) if c is not None]
         mu, info = solve(constraint=lambda s, xp=torch: torch.cat([c(s, xp) for c in parts]))
@@ -996,7 +989,7 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
                  early_stop: bool = True, on_update: Callable[[int], None] | None = None) -> None:
     """PPO on the last node of `graph` under T_k and Eq. 4, with its checks from rho_k.
 
-    With task.handover_regression, V_parent is refitted at every check to the returns that
+    Our addition (every task): V_parent is refitted at every check to the returns that
     followed the child's hand-overs (`handover_targets`), and V-bar_parent is recomputed for
     the refitted V from Alg. 3's own labelled starts (`set_threshold`): the zone the child
     hands over into is always the one V_parent's threshold defines. The policy kept at the end
@@ -1006,7 +999,7 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
     parent = node.parent
     p = None if parent is None else graph[parent]
     handover_data = None
-    if task.handover_regression and p is not None:
+    if p is not None:
         # the parent's own regression data, so that fitting it to hand-over states does not
         # make it forget its own start distribution
         own = _rollouts(task, graph, task.sample_states(p.mu, math.sqrt(1.5) * p.sigma, task.regression_episodes,
@@ -1042,7 +1035,7 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
         log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%" + _handover_calibration(task, graph, k, ro))
         if rate > best["rate"]:
             best.update(rate=rate, update=info["update"], snap=last["snap"])
-        if handover_data is not None:  # our addition (task.handover_regression): V_parent learns what it gets there
+        if handover_data is not None:  # our addition: V_parent learns what it gets there
             handover_data.append(handover_targets(task, graph, k, ro))
             X, Y = (np.concatenate(z) for z in zip(*handover_data))
             fit_value(p.agent, X, Y, seed=seed + info["update"])

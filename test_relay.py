@@ -44,6 +44,8 @@ def value_agent(obs_dim, act_dim, feature: int, scale: float = 100.0) -> Agent:
         a.v[0].weight[0, feature] = 0.5  # tanh(0.5 f) then tanh(. ) then * scale: monotone in f
         a.v[2].weight[0, 0] = 1.0
         a.v[4].weight[0, 0] = scale
+        a.obs_rms.var[:] = 10.0 ** 2  # as if trained on every state (the trust region has its own tests) ...
+        a.obs_rms.var[feature] = 1.0  # ... while V stays tanh(0.5 f) of the raw feature
     return a
 
 
@@ -266,7 +268,7 @@ def test_eq3_stays_inside_the_zones_trust_region():
     plain, _ = relay.next_mu_rho(V, node.v_bar, node.mu, task.mu_rho, node.w, task.constraint,
                                  list(zip(task.state_low, task.state_high)), task.difference)
     assert math.cos(plain[1]) == pytest.approx(-1.0, abs=1e-3) and plain[0] == pytest.approx(-0.3, abs=1e-3)
-    task.trust_z = 4.0
+    assert task.trust_z == 4.0  # every task's default
     mu, info = relay.solve_eq3(task, node)
     assert info["trust_resolved"] and info["success"]
     assert math.cos(mu[1]) == pytest.approx(0.6, abs=1e-3) and mu[0] == pytest.approx(-0.3, abs=1e-3)
@@ -1134,7 +1136,7 @@ def test_handover_regression_targets_are_the_parents_return_after_the_handover()
 
 
 def test_handover_regression_refits_the_parent_while_the_child_trains(tmp_path):
-    task = small_task(handover_regression=True, success_target=2.0, node_steps=512)
+    task = small_task(success_target=2.0, node_steps=512)
     graph = relay.learn_relay_networks(task, tmp_path / "a", seed=0, log=lambda *_: None, max_nodes=1)
     before = [p.detach().clone() for p in graph[0].agent.v.parameters()]
     pi_before = [p.detach().clone() for p in graph[0].agent.pi.parameters()]
@@ -1167,7 +1169,7 @@ def three_checked_nodes(out, max_nodes=None):
     """Alg. 1's line-10 checks of 1, 2, 3 nodes: 0 %, 100 %, 0 % (2 episodes each). Every node's
     checks from rho_k: 0 % at update 2, 100 % at update 4, so each child keeps its second check
     and its parent's V as the hand-over regression left it there."""
-    task = small_task(keep_best=True, graph_patience=None, handover_regression=True, success_target=2.0,
+    task = small_task(keep_best=True, graph_patience=None, success_target=2.0,
                       max_nodes=3, eval_episodes=2, node_steps=512, node_success=2.0,
                       success=planned(False, False, True, True, False, False),
                       check_success=planned(False, False, *[False, False, True, True] * 2))
@@ -1425,7 +1427,7 @@ def test_robot_chain_roots_lean_back_then_forward_and_sample_valid_states(name):
 
 
 def test_a_node_that_is_not_done_is_trained_again_from_its_parent_as_it_was(tmp_path):
-    task = small_task(success=lambda obs, failed: False, handover_regression=True, node_eval_every=1,
+    task = small_task(success=lambda obs, failed: False, node_eval_every=1,
                       node_steps=256, node_tries=3)
     root = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
     mu = task.mu_rho0 + 0.3
@@ -1475,7 +1477,7 @@ def kept_child():
     """A root, then a child that is never done (bar 2.0) over 5 updates with checks at updates
     2 (50 %) and 4 (100 %), the hand-over regression on; what the child and its parent were
     at every update (before that update's check: the pair the check runs)."""
-    task = small_task(handover_regression=True, node_eval_every=2, node_steps=128 * 5, node_success=2.0)
+    task = small_task(node_eval_every=2, node_steps=128 * 5, node_success=2.0)
     graph = []
     relay.train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
     v_bar_trained = graph[0].v_bar
