@@ -132,6 +132,7 @@ class CartpoleSwingUp(PygameView, gym.Env):
     pole_mass = 0.595  # kg
     pole_length = 1.0  # m, uniform rod hinged at one end
     track_half = 2.0  # m
+    obs_names = ["x [m]", "cos th", "sin th", "x' [m/s]", "th' [rad/s]"]  # axis labels, for plots
     dt = 0.02  # s per action
     substeps = 10  # pymunk steps per action
 
@@ -260,6 +261,12 @@ class Link:
     anchor: tuple = (0.0, 0.0)
     limits: tuple = (0.0, 0.0)
     gear: float = 0.0
+
+
+def up_stretches(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The stretches [start, end) of a (T,) bool array where it holds: (starts, ends)."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], up.astype(int), [0]])))
+    return edges[::2], edges[1::2]
 
 
 class PlanarRobot(PygameView, gym.Env):
@@ -460,6 +467,62 @@ class PlanarRobot(PygameView, gym.Env):
         """The paper's root-node termination on states (..., d): torso height or tilt out of bounds."""
         y, th = state[..., 1], state[..., 2]
         return (y <= cls.root_height[0]) | (y >= cls.root_height[1]) | (np.abs(th) >= cls.root_angle)
+
+    @property
+    def obs_names(self) -> list[str]:
+        """Axis labels of the observation entries, for plots."""
+        q = [link.name for link in self.links[1:]]
+        return ["y [m]", "theta [rad]", *[f"q_{n}" for n in q], "x' [m/s]", "y' [m/s]", "theta'", *[f"q'_{n}" for n in q]]
+
+    # --- episode measures on observations (T+1, obs_dim) = [y, theta, q(J), x_dot, ...] -----------
+    @classmethod
+    def up(cls, obs: np.ndarray) -> np.ndarray:
+        """(T,) whether the torso is inside the root's bounds: above root_height[0], |theta| < root_angle."""
+        return (obs[:, 0] > cls.root_height[0]) & (np.abs(obs[:, 1]) < cls.root_angle)
+
+    @classmethod
+    def forward_distance(cls, obs: np.ndarray) -> float:
+        """Forward distance walked upright: the observed torso x_dot integrated over the control
+        steps that end with the torso up (observations carry no x; sliding or crawling does not count)."""
+        return float(np.sum(obs[1:, len(cls.links) + 1] * cls.up(obs[1:])) * cls.dt)
+
+    @classmethod
+    def time_up(cls, obs: np.ndarray) -> float:
+        """The longest time (s) the torso stays up without a break (getting up passes through the
+        bounds briefly, so the first stretch up is not the one that counts); 0 if never up."""
+        starts, ends = up_stretches(cls.up(obs))
+        return float((ends - starts).max(initial=0) * cls.dt)
+
+    @classmethod
+    def success_rule(cls, min_distance: float = 1.0, settle: float = 0.0):
+        """(obs, failed) -> bool, the getting-up and push tasks' success: the torso gets up, never
+        leaves the bounds again (it does not fall), the episode runs to the time limit, and the
+        torso moves at least `min_distance` m forward from the moment it was up. `settle` (s): that
+        moment is the start of the first stretch up that lasts `settle` s (or to the end), so a
+        get-up's swing through the bounds for less is not yet up and not a fall (0: first touch)."""
+        n_settle = int(round(settle / cls.dt))
+
+        def success(obs: np.ndarray, failed: bool) -> bool:
+            up = cls.up(obs)
+            starts, ends = up_stretches(up)
+            settled = starts[(ends - starts >= n_settle) | (ends == len(up))]
+            if failed or not len(settled):
+                return False
+            i = int(settled[0])  # the moment it was up
+            return bool(up[i:].all()) and cls.forward_distance(obs[i:]) >= min_distance
+        return success
+
+    @classmethod
+    def recovered_rule(cls, min_distance: float = 1.0):
+        """(obs, failed) -> bool: the episode ends up, up since it last got up, and `min_distance`
+        m forward in that last stretch; unlike `success_rule` a fall before it is allowed (a
+        child from an upright rho_k may fall, get up and walk)."""
+        def recovered(obs: np.ndarray, failed: bool) -> bool:
+            up = cls.up(obs)
+            if failed or not up[-1]:
+                return False
+            return cls.forward_distance(obs[int(up_stretches(up)[0][-1]):]) >= min_distance
+        return recovered
 
     _supine_cache: dict = {}
 

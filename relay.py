@@ -7,22 +7,29 @@ constrained optimisation over its parent's value function (Eq. 3), and is reward
 reaching states the parent's value function calls good, where control is handed over
 (Eq. 4). The file follows the paper's order:
 
-    Task ............. the MDP and the user's choices, as data (cartpole, robots, humanoid)
-    Alg. 3 ........... compute_threshold (V-bar by an exhaustive 1-D split)
-    Eq. 3 ............ next_mu_rho (scipy SLSQP, torch autograd Jacobians), Appendix D w;
-                       solve_eq3 (Alg. 1 line 12: over the node's zone, trust test included)
+    Task ............. the MDP and the user's choices, as data
+    the graph ........ Node: rho_k, and the edge pi_k, V_k, V-bar_k to the parent; the good zone
+    Alg. 3 ........... compute_threshold, set_threshold (V-bar by an exhaustive 1-D split)
+    Eq. 3 ............ next_mu_rho (scipy SLSQP, torch autograd Jacobians), Appendix D's w,
+                       solve_eq3 (Alg. 1 line 12: from the node's zone, trust test included)
     Eq. 4 ............ relay_hook (hand-over termination and bonus alpha * V_parent)
-    Alg. 1 ........... learn_relay_networks, with the additional value regression;
-                       MANUAL mode (Task.subtasks instead of Eq. 3)
+    PolicySearch ..... train_node (PPO, the additional value regression, Alg. 3)
+    Alg. 1 ........... alg1; MANUAL mode, learn_manual (Task.subtasks instead of Eq. 3)
+    Alg. 2 ........... learn_multi_relay_networks (chains, D_KL merge)
     execution ........ execute (start at the node of highest V, hand over to parents;
-                       non-parent switching; NR's "max" rule)
-    baselines ........ ONE, NR, CL, testing curves, alpha/size sweeps, confusion matrices
-    CLI .............. python relay.py TASK [--out DIR] [--seed N] [--resume] [--evaluate DIR [--render]]
-                       python relay.py {compare,alpha,size,confusion} TASK [--seeds N]
+                       non-parent switching; NR's "max" rule), rollout_node (one node under T_k)
+    checkpoints, CLI . python relay.py TASK [--out DIR] [--seed N] [--resume] [--evaluate DIR]
+    tasks ............ cartpole (Appendix B.1), hopper and walkers (B.2-B.4), humanoid (B.5)
+
+The paper's experiments live beside the method, in experiments/: baselines.py (ONE, NR,
+CL, testing curves, alpha and size sweeps, confusion matrices), render.py (rollout plots,
+the graph's picture, a GIF), seeds.py (seed sweeps).
 
 Units: every V here is in the units of the true discounted return (ppo.Agent.value),
 which is what Eq. 3, Eq. 4 and Alg. 3 compare against.
 """
+
+
 from __future__ import annotations
 
 import os
@@ -34,14 +41,13 @@ for _blas in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse
 import copy
+import dataclasses
 import functools
 import json
 import math
 import shlex
-import shutil
 import sys
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -60,7 +66,7 @@ class RelayError(Exception):
 
 
 # ---------------------------------------------------------------------------------------
-# Task: the MDP {S, A, r, T, rho, P} and the user's choices (rho_0, w, alpha, budgets)
+# Task: the MDP {S, A, r, T, rho, P} and the user's choices (rho_0, alpha, budgets)
 # ---------------------------------------------------------------------------------------
 def reset_to_state(env: gym.Env, state: np.ndarray, seed: int | None = None):
     """Install `state` in `env` at reset (the interface of envs.py); returns the observation."""
@@ -77,6 +83,38 @@ class Subtask:
     parent: int | None
     env_kwargs: dict = field(default_factory=dict)
     steps: int | None = None
+
+
+@dataclass
+class Schedule:
+    """When PolicySearch and Alg. 1 stop, and how they check (the paper gives no numbers: ours)."""
+    root_steps: int = 200_000  # PPO budget of the root (an upper bound: see node_success)
+    node_steps: int = 300_000  # PPO budget of every later node
+    node_success: float = 0.9  # a node is done when its chain succeeds this often from rho_k, twice in a row
+    node_eval_every: int = 5  # PPO updates between those checks
+    node_eval_episodes: int = 32
+    check_success: Callable[[np.ndarray, bool], bool] | None = None  # the success of those checks (None: Task.success)
+    min_steps: int = 0  # no early stop of a node before this many samples
+    patience: int | None = None  # also stop a node after this many checks without a better chain success (from min_steps on)
+    node_tries: int = 1  # our addition: a node k >= 1 that ends not done is retrained afresh, up to this many runs
+    success_target: float = 0.95  # Alg. 1 line 10: "the graph succeeds from rho"
+    max_nodes: int = 6
+    keep_best: bool = True  # our addition: Alg. 1 (auto mode, one chain) hands out the best graph it checked
+    graph_patience: int | None = 2  # our addition: Alg. 1 stops after this many nodes in a row left it worse than its best
+    eval_episodes: int = 100  # rollouts from rho of Alg. 1's line-10 check and of the final evaluation
+    threshold_samples: int = 100  # M of Alg. 3
+    regression_episodes: int = 64  # rollouts for the additional value regression
+    confusion_episodes: int = 0  # > 0: record Fig. 3c/d confusion matrices for every node (extra rollouts)
+
+
+@dataclass
+class Alg2:
+    """Multiple chains (Alg. 2, Appendix A)."""
+    roots: list = field(default_factory=list)  # (mu, sigma) of each chain's rho_0, in order
+    merge_epsilon: float = 0.5  # line 16: merge when D_KL(rho_N~ || rho_{k+1}) < epsilon, see `kl_gaussians`
+    edge_choice: str = "value"  # a merged node picks an edge by "value" (highest V) or at "random"
+    start_rule: str = "value"  # execution's first node: "value" (paper) or "zone" (ours), see `start_nodes`
+    direction: Callable[[np.ndarray], str] | None = None  # which way an episode (T+1, obs_dim) went, per chain
 
 
 @dataclass
@@ -100,42 +138,19 @@ class Task:
     state_high: np.ndarray
     success: Callable[[np.ndarray, bool], bool]  # (observations (T+1, obs_dim), failed) -> success
     constraint: Callable | None = None  # C(s) >= 0 of Eq. 3: (states (..., d), xp) -> (..., m)
+    valid_state: Callable[[np.ndarray], np.ndarray] | None = None  # projects sampled starts onto C(s) >= 0
     root_termination: Callable[[np.ndarray], np.ndarray] | None = None  # T_0's extra failure, on obs (B, obs_dim)
     reset_to: Callable = reset_to_state  # (env, state, seed) -> obs
+    angles: tuple = ()  # state entries that are angles: differences wrapped to [-pi, pi) (Eq. 3, Alg. 2's KL)
     alpha: float = 30.0  # Eq. 4 relay bonus weight (paper: 30 in every experiment)
-    w: float | None = None  # Eq. 3 weight; None: Appendix D rule, see `appendix_d_w`
-    ppo: PPOConfig = field(default_factory=PPOConfig)
-    root_steps: int = 200_000  # PPO budget of the root (an upper bound: see node_success)
-    node_steps: int = 300_000  # PPO budget of every later node
-    node_success: float = 0.9  # a node is done when its chain succeeds this often from rho_k, twice in a row
-    check_success: Callable[[np.ndarray, bool], bool] | None = None  # the success of those checks (None: `success`)
-    node_eval_every: int = 5  # PPO updates between those checks
-    node_eval_episodes: int = 32
-    success_target: float = 0.95  # Alg. 1 line 10: "the graph succeeds from rho"
-    max_nodes: int = 6
-    eval_episodes: int = 100
-    threshold_samples: int = 100  # M of Alg. 3
-    regression_episodes: int = 64  # rollouts for the additional value regression
-    obs_names: list[str] | None = None  # axis labels of the rollout plot
-    valid_state: Callable[[np.ndarray], np.ndarray] | None = None  # projects sampled starts onto C(s) >= 0
-    min_steps: int = 0  # no early stop of a node before this many samples
-    patience: int | None = None  # also stop a node after this many checks without a better chain success (from min_steps on)
-    confusion_episodes: int = 0  # > 0: record Fig. 3c/d confusion matrices for every node (extra rollouts)
     trust_z: float = 4.0  # our addition: zones and Eq. 3 (solve_eq3) hold only states within this many std of the node's data
-    distance: Callable[[np.ndarray], float] | None = None  # forward distance of an episode (T+1, obs_dim), reported
-    time_up: Callable[[np.ndarray], float] | None = None  # longest time on its feet in an episode (T+1, obs_dim), reported
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    schedule: Schedule = field(default_factory=Schedule)
     subtasks: list[Subtask] | None = None  # MANUAL mode: the nodes, in training order
     mode: str = "auto"  # "auto": Alg. 1 with Eq. 3; "manual": train `subtasks`
     switching: str = "parent"  # execution: "parent" (to the parent only), "any" (also non-parent), "max" (NR)
-    start_rule: str = "value"  # execution's first node: "value" (paper) or "zone" (ours), see `start_nodes`
-    angles: tuple = ()  # state entries that are angles: differences wrapped to [-pi, pi) (Eq. 3, Alg. 2's KL)
-    chain_roots: list = field(default_factory=list)  # Alg. 2: (mu, sigma) of each chain's rho_0, in order
-    merge_epsilon: float = 0.5  # Alg. 2 line 16: merge when D_KL(rho_N~ || rho_{k+1}) < epsilon, see `kl_gaussians`
-    edge_choice: str = "value"  # Alg. 2: a merged node picks an edge by "value" (highest V) or at "random"
-    direction: Callable[[np.ndarray], str] | None = None  # which way an episode (T+1, obs_dim) went, per chain
-    keep_best: bool = True  # our addition: Alg. 1 (auto mode, one chain) hands out the best graph it checked
-    graph_patience: int | None = 2  # our addition: Alg. 1 stops after this many nodes in a row left it worse than its best
-    node_tries: int = 1  # our addition: a node k >= 1 that ends not done is retrained afresh, up to this many runs
+    alg2: Alg2 = field(default_factory=Alg2)
+    measures: dict = field(default_factory=dict)  # name -> fn(episode observations (T+1, obs_dim)) -> float, reported
 
     def sample_states(self, mu, sigma, n: int, rng: np.random.Generator) -> np.ndarray:
         """n states from N(mu, diag(sigma^2)), clipped to the state box (and made physically
@@ -156,220 +171,12 @@ class Task:
         return torch.where(torch.as_tensor(mask), torch.atan2(torch.sin(d), torch.cos(d)), d)
 
 
-# --- cartpole swing-up (Appendix B.1) ----------------------------------------------------
-def cartpole_success(obs: np.ndarray, failed: bool) -> bool:
-    """Still on the track at the time limit, pole within ~18 deg of upright for the last 1 s."""
-    return (not failed) and len(obs) > 50 and bool(np.all(obs[-50:, 1] > 0.95))
-
-
-def cartpole_side(obs: np.ndarray) -> str:
-    """The side the pole is caught from: sin theta where it last came within 45 deg of upright
-    (theta > 0 leans the pole towards -x, "left")."""
-    up = obs[:, 1] > math.cos(math.pi / 4)
-    entries = np.flatnonzero(up[1:] & ~up[:-1]) + 1
-    if not len(entries):
-        return "upright throughout" if up.all() else "never up"
-    return "left" if obs[entries[-1], 2] > 0 else "right"
-
-
-def cartpole_task() -> Task:
-    pi = math.pi
-    return Task(
-        name="cartpole",
-        make_env=lambda **kw: gym.make("RelayCartpoleSwingUp-v0", disable_env_checker=True, **kw),
-        obs_of_state=envs.CartpoleSwingUp.observation_of_state,
-        constraint=envs.CartpoleSwingUp.constraint,
-        # state [x, theta, x_dot, theta_dot]; theta = 0 upright, pi hanging
-        mu_rho=np.array([0.0, pi, 0.0, 0.0]), sigma_rho=np.array([0.05, 0.05, 0.05, 0.05]),
-        # wide start distributions: a node's good zone lies inside the region it trained on,
-        # so the width of rho_k sets how far each Eq. 3 step can reach
-        mu_rho0=np.zeros(4), sigma_rho0=np.array([0.3, 0.8, 0.5, 1.5]),
-        sigma_node=np.array([0.3, 0.8, 0.5, 1.5]),
-        # |x| <= 0.5: otherwise Eq. 3 lowers V most cheaply by pushing the cart towards the track end
-        state_low=np.array([-0.5, -4.0, -5.0, -10.0]), state_high=np.array([0.5, 4.0, 5.0, 10.0]),
-        root_termination=lambda obs: obs[:, 1] < 0.0,  # pole below horizontal (Appendix B.1)
-        success=cartpole_success, obs_names=["x [m]", "cos th", "sin th", "x' [m/s]", "th' [rad/s]"],
-        root_steps=200_000, node_steps=300_000, node_success=0.85,
-        # MANUAL mode (--mode manual, the paper's MANUAL baseline): a user's chain upright -> horizontal -> hanging
-        subtasks=[Subtask(np.zeros(4), np.array([0.3, 0.8, 0.5, 1.5]), None),
-                  Subtask(np.array([0.0, pi / 2, 0.0, 0.0]), np.array([0.3, 0.8, 0.5, 1.5]), 0),
-                  Subtask(np.array([0.0, pi, 0.0, 0.0]), np.array([0.3, 0.8, 0.5, 1.5]), 1)],
-        angles=(1,), direction=cartpole_side,
-        # Alg. 2 (--chains 2): the first root leans right (theta < 0: towards +x), the second
-        # left; one-sided (sigma_theta 0.2, sigma_theta_dot 0.5), so that each root's good zone
-        # lies on its side (with 0.4 and 1.5 both chains' Eq. 3 steps went to theta < 0)
-        chain_roots=[(np.array([0.0, -0.5, 0.0, 0.0]), np.array([0.3, 0.2, 0.5, 0.5])),
-                     (np.array([0.0, 0.5, 0.0, 0.0]), np.array([0.3, 0.2, 0.5, 0.5]))],
-    )
-
-
-# --- planar robots: get up from lying on the back, recover from a push (Appendices B.2-B.4)
-def robot_up(cls, obs: np.ndarray) -> np.ndarray:
-    """(T,) whether the torso is inside the root's bounds: above cls.root_height[0], |theta| < cls.root_angle."""
-    return (obs[:, 0] > cls.root_height[0]) & (np.abs(obs[:, 1]) < cls.root_angle)
-
-
-def robot_forward_distance(cls) -> Callable[[np.ndarray], float]:
-    """Forward distance walked upright in an episode (T+1, obs_dim): the observed torso
-    x_dot integrated over the control steps that end with the torso up (observations carry
-    no x; sliding or crawling on the ground does not count)."""
-    i_xdot = len(cls.links) + 1  # obs = [y, theta, q(J), x_dot, ...], J = links - 1
-    return lambda obs: float(np.sum(obs[1:, i_xdot] * robot_up(cls, obs[1:])) * cls.dt)
-
-
-def up_stretches(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The stretches [start, end) of a (T,) bool array where it holds: (starts, ends)."""
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], up.astype(int), [0]])))
-    return edges[::2], edges[1::2]
-
-
-def robot_time_up(cls) -> Callable[[np.ndarray], float]:
-    """The longest time (s) the torso stays inside the root's bounds without a break in an
-    episode (T+1, obs_dim); 0 if never up. (Getting up passes through the bounds briefly, so
-    the first stretch up is not the one that counts.)"""
-    def time_up(obs: np.ndarray) -> float:
-        starts, ends = up_stretches(robot_up(cls, obs))
-        return float((ends - starts).max(initial=0) * cls.dt)
-    return time_up
-
-
-def robot_success(cls, min_distance: float = 1.0, settle: float = 0.0) -> Callable[[np.ndarray, bool], bool]:
-    """Success of the getting-up and push tasks: the torso gets inside the root's bounds
-    (height above cls.root_height[0], |theta| < cls.root_angle), never leaves them again
-    (it does not fall), the episode runs to the time limit, and the torso moves forward at
-    least `min_distance` m from the moment it was up.
-
-    `settle` (s, our addition, the walker from supine): the moment the robot is up is the
-    start of its first stretch inside the bounds that lasts at least `settle` s (or runs to
-    the episode's end). A get-up whose swing passes through the bounds for less than that
-    and out again, before the torso is upright for good, is not yet up, so that pass is not
-    a fall; leaving the bounds after a stretch that long is. 0: the first touch (strict)."""
-    distance = robot_forward_distance(cls)
-    n_settle = int(round(settle / cls.dt))
-
-    def success(obs: np.ndarray, failed: bool) -> bool:
-        if failed:
-            return False
-        up = robot_up(cls, obs)
-        starts, ends = up_stretches(up)
-        settled = starts[(ends - starts >= n_settle) | (ends == len(up))]
-        if not len(settled):
-            return False
-        i = int(settled[0])  # the moment it was up
-        return bool(up[i:].all()) and distance(obs[i:]) >= min_distance
-    return success
-
-
-def robot_recovered(cls, min_distance: float = 1.0) -> Callable[[np.ndarray, bool], bool]:
-    """Success of a node's check from rho_k (Task.check_success), for robots: the episode ends
-    with the torso inside the root's bounds, it has stayed inside since it last entered them,
-    and it moved forward at least `min_distance` m in that last stretch. Unlike
-    `robot_success` a fall before that stretch is allowed: a rho_k that starts upright
-    (a backward lean) is solved by a child that falls, gets up and relays, and that is the
-    skill the chain needs from supine."""
-    distance = robot_forward_distance(cls)
-
-    def recovered(obs: np.ndarray, failed: bool) -> bool:
-        up = robot_up(cls, obs)
-        if failed or not up[-1]:
-            return False
-        last = int(up_stretches(up)[0][-1])  # start of the final stretch up
-        return distance(obs[last:]) >= min_distance
-    return recovered
-
-
-def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
-    """A PlanarRobot task: rho = the named start `start` with small noise, rho_0 = standing
-    with wider noise (the root's simpler task), states [x, y, theta, q, x_dot, y_dot,
-    theta_dot, q_dot] with x fixed at 0 (nothing depends on it), C(s) = the robot's
-    constraint plus "resting on the ground"."""
-    n = len(cls.links) - 1
-    starts = cls.named_starts()
-    q_lo, q_hi = np.array([l.limits for l in cls.links[1:]]).T
-
-    def per_entry(y, theta, q, v, omega, q_dot):  # a vector over the state layout, x entry 0
-        return np.array([0.0, y, theta, *[q] * n, v, v, omega, *[q_dot] * n])
-    obs_names = ["y [m]", "theta [rad]", *[f"q_{l.name}" for l in cls.links[1:]], "x' [m/s]", "y' [m/s]",
-                 "theta'", *[f"q'_{l.name}" for l in cls.links[1:]]]
-    task = Task(
-        name=name,
-        make_env=lambda **kw: gym.make(env_id, disable_env_checker=True, **kw),
-        obs_of_state=cls.observation_of_state,
-        constraint=cls.resting_constraint, valid_state=cls.valid_state,
-        mu_rho=starts[start], sigma_rho=per_entry(0.005, 0.005, 0.005, 0.005, 0.005, 0.005),
-        mu_rho0=starts["standing"], sigma_rho0=per_entry(0.0, 0.1, 0.1, 0.2, 0.5, 0.5),
-        sigma_node=per_entry(0.0, 0.2, 0.2, 0.3, 1.0, 1.0),
-        state_low=np.array([0.0, 0.0, -math.pi, *q_lo, -3.0, -3.0, -10.0, *[-15.0] * n]),
-        state_high=np.array([0.0, 2.0, math.pi, *q_hi, 3.0, 3.0, 10.0, *[15.0] * n]),
-        root_termination=lambda obs: cls.root_failed(np.hstack([np.zeros((len(obs), 1)), obs])),
-        success=robot_success(cls), distance=robot_forward_distance(cls), time_up=robot_time_up(cls),
-        obs_names=obs_names,
-        root_steps=600_000, node_steps=1_500_000, min_steps=300_000, patience=6, node_success=0.8, node_eval_every=25,
-        node_eval_episodes=16, max_nodes=5, success_target=0.8,
-    )
-    lean = np.zeros(len(starts["standing"]))
-    lean[2] = 0.15  # torso pitch (theta > 0 leans back)
-    # Alg. 2 (--chains 2, the paper's hopper): the first root leans back, the second forward
-    task.chain_roots = [(starts["standing"] + lean, task.sigma_rho0), (starts["standing"] - lean, task.sigma_rho0)]
-    for k, v in overrides.items():
-        setattr(task, k, v)
-    return task
-
-
-def humanoid_task(assist: float = 2000.0) -> Task:
-    """Humanoid walks (Appendix B.5) in MANUAL mode: node 0 learns to walk with the torso
-    pitch assist on (envs.PlanarHumanoid's 2-D stand-in for the paper's sagittal-plane
-    restriction); node 1 learns without it, from standing with its pitch and joints
-    disturbed, to bring the robot back to states node 0's V calls good. At run time the
-    physics is unconstrained and the executor may switch to any node (non-parent switching)."""
-    cls = envs.PlanarHumanoid
-    task = robot_task("humanoid", "RelayPlanarHumanoid-v0", cls, "standing", switching="any", mode="manual",
-                      root_steps=1_500_000, node_steps=1_500_000, success_target=0.9)
-    n = len(cls.links) - 1
-    disturbed = np.array([0.0, 0.0, 0.3, *[0.2] * n, 0.5, 0.5, 1.0, *[1.0] * n])
-    task.subtasks = [Subtask(task.mu_rho0, task.sigma_rho0, None, {"torso_assist": assist}),
-                     Subtask(task.mu_rho0, disturbed, 0, {})]
-    return task
-
-
-TASKS: dict[str, Callable[[], Task]] = {
-    "cartpole": cartpole_task,
-    "hopper": lambda: robot_task("hopper", "RelayHopper-v0", envs.Hopper, "supine"),
-    "walker-push": lambda: robot_task("walker-push", "RelayWalker2D-v0", envs.Walker2D, "pushed", success_target=0.9),
-    # gamma 0.998: V looks ~4 s ahead, not ~1 s, and a walker can fall seconds after a hand-over;
-    # check_success: a node's check from rho_k allows a fall before it gets up and walks (see
-    # robot_recovered), else the checks keep "stay balanced" policies that cannot get up;
-    # node_tries 3: whether node 1's PPO finds the hand-over at all varies from seed to seed;
-    # settle 0.2 s: a get-up's swing through the root's bounds for under 0.2 s is not yet up
-    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7,
-                                 ppo=PPOConfig(gamma=0.998), check_success=robot_recovered(envs.Walker2D),
-                                 node_tries=3, success=robot_success(envs.Walker2D, settle=0.2)),
-    "humanoid": humanoid_task,
-}
-
-
-def get_task(spec: str) -> Task:
-    """A built-in task by name, or a user's own from FILE.py[:NAME]: NAME (default `task`) is
-    a Task, or a function of no arguments that returns one. RelayError (one line) otherwise."""
-    if spec in TASKS:
-        return TASKS[spec]()
-    file, _, name = spec.partition(":")
-    if not file.endswith(".py"):
-        raise RelayError(f"unknown task {spec!r}: choose from {', '.join(sorted(TASKS))}, or give FILE.py[:NAME]")
-    if not Path(file).is_file():
-        raise RelayError(f"task file {file} does not exist")
-    import importlib.util
-    module_spec = importlib.util.spec_from_file_location(Path(file).stem, file)
-    module = importlib.util.module_from_spec(module_spec)
-    try:
-        module_spec.loader.exec_module(module)
-    except Exception as e:
-        raise RelayError(f"task file {file} does not import: {type(e).__name__}: {e}") from None
-    obj = getattr(module, name or "task", None)
-    task = obj() if callable(obj) and not isinstance(obj, Task) else obj
-    if not isinstance(task, Task):
-        raise RelayError(f"{file} has no Task named {name or 'task'!r} (a relay.Task or a function returning one)")
-    return task
+def configured(task: Task, **changes) -> Task:
+    """A copy of `task` with fields changed by name, a field of Task, Task.schedule or Task.alg2
+    (e.g. configured(task, alpha=10, root_steps=1000)); TypeError for a name none of them has."""
+    groups = {"schedule": task.schedule, "alg2": task.alg2}
+    inner = {g: {k: changes.pop(k) for k in list(changes) if k in obj.__dataclass_fields__} for g, obj in groups.items()}
+    return dataclasses.replace(task, **changes, **{g: dataclasses.replace(groups[g], **c) for g, c in inner.items() if c})
 
 
 # ---------------------------------------------------------------------------------------
@@ -388,13 +195,13 @@ class Node:
     t0: bool = False  # trained under the root's T_0 (Alg. 1's root; not the ONE baseline)
     zone: np.ndarray | None = None  # Alg. 3's sampled starts with V_k > V-bar_k: Eq. 3's search starts
     env_kwargs: dict = field(default_factory=dict)  # env options pi_k trained under (MANUAL subtasks)
-    confusion: dict | None = None  # Fig. 3c/d confusion matrices, when task.confusion_episodes > 0
+    confusion: dict | None = None  # Fig. 3c/d confusion matrices, when task.schedule.confusion_episodes > 0
     chain: int = 0  # Alg. 2: the chain i this node (or edge) was trained in
     edge_of: int | None = None  # Alg. 2 merge: this entry is a second edge of node edge_of (starts from its rho)
     check: float | None = None  # Alg. 1 line 10: success from rho of the graph (chain) ending at this node
     done: bool | None = None  # its checks from rho_k reached the bar twice in a row (else: budget or patience ended it)
     node_check: float | None = None  # the check from rho_k of the policy it kept (None: never checked)
-    tries: int = 1  # PolicySearch runs it took (Task.node_tries); samples and seconds count them all
+    tries: int = 1  # PolicySearch runs it took (Schedule.node_tries); samples and seconds count them all
     alg3: dict | None = None  # Alg. 3's labelled starts {"starts", "start_obs", "good", "R_bar"}: V-bar of a refitted V
 
 
@@ -434,237 +241,12 @@ def obs_z(node: Node, obs, xp=np):
     return (obs - mean) / xp.sqrt(var + 1e-8)
 
 
-# ---------------------------------------------------------------------------------------
-# Batched rollouts: one env per episode, stepped in lockstep, one torch call per node
-# ---------------------------------------------------------------------------------------
-@dataclass
-class Rollouts:
-    returns: np.ndarray  # (B,) undiscounted sum of env rewards
-    discounted: np.ndarray  # (B,) J of the rollout: sum gamma^t r_t (+ alpha gamma^tf g, Eq. 4)
-    failed: np.ndarray  # (B,) ended by a failure condition of T (or T_0 for the root)
-    handed: np.ndarray  # (B,) ended by a hand-over to the parent (single-node rollouts)
-    judge: Callable[[np.ndarray, bool], bool]  # task.success
-    lengths: np.ndarray  # (B,)
-    start_obs: np.ndarray  # (B, obs_dim)
-    obs: list  # per episode (T+1, obs_dim) observations
-    active: list  # per episode (T+1,) index of the node in control
-    rewards: list  # per episode (T,) rewards, relay bonus included
-    frames: list | None = None  # per episode [(step, rgb image)] when rendered
-    starts: np.ndarray | None = None  # (B, d) the start states
-
-    @functools.cached_property
-    def success(self) -> np.ndarray:
-        """(B,) task.success on each whole episode, judged when first asked for (a node's checks
-        may judge by Task.check_success instead)."""
-        return np.array([self.judge(o, bool(f)) for o, f in zip(self.obs, self.failed)], bool)
-
-
-def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_node: int | None,
-              single_node: bool, deterministic: bool = True, frame_every: int = 0,
-              env_kwargs: dict | None = None, among: list[int] | None = None) -> Rollouts:
-    """Roll out from `starts` (B, d).
-
-    single_node=False: execute the graph (section "Applying Relay Networks"): begin at
-    `start_node` or, if None, where `start_nodes` says (the highest V); whenever the parent's V exceeds
-    its V-bar, hand over to the parent (repeatedly, in the same step); the root runs to the
-    end; only T ends an episode.
-    single_node=True: run node `start_node` alone under its own T_k (Alg. 1 line 11): a
-    hand-over ends the rollout with the Eq. 4 bonus, the root's extra termination counts
-    as failure. This is what Alg. 3 and the value regression roll out.
-    frame_every > 0: also keep an rgb_array frame every that many steps (for a video).
-    env_kwargs: the env options to run in (default: node start_node's own when single_node,
-    the original task's otherwise).
-    among: the graph entries this execution may use (one chain of Alg. 2's graph, see
-    `chain_entries`; default all): with start_node None it begins at the highest V among them.
-    Where control reaches a merged node (Alg. 2), it picks one of the node's edges that are
-    among them, by task.edge_choice.
-    """
-    B = len(starts)
-    if env_kwargs is None:
-        env_kwargs = graph[start_node].env_kwargs if single_node else {}  # T_k's physics, or the original task's
-    if frame_every:
-        env_kwargs = {**env_kwargs, "render_mode": "rgb_array"}
-    env_list = [task.make_env(**env_kwargs) for _ in range(B)]
-    obs = np.stack([task.reset_to(e, s, seed + i) for i, (e, s) in enumerate(zip(env_list, starts))]).astype(np.float32)
-    gen = torch.Generator().manual_seed(seed)
-    rng = np.random.default_rng(seed)  # Alg. 2's random edge choice
-    gamma = task.ppo.gamma
-    allowed = np.ones(len(graph), bool)
-    if among is not None:
-        allowed[:] = False
-        allowed[list(among)] = True
-    if start_node is None:
-        active = _choose_edge(task, graph, start_nodes(task, graph, obs, allowed), obs, np.ones(B, bool), rng, allowed)
-    else:
-        active = np.full(B, start_node)
-    if not single_node:
-        active = _switch(task, graph, active, obs, rng, allowed)
-    alive = np.ones(B, bool)
-    ret, disc, failed, handed = np.zeros(B), np.zeros(B), np.zeros(B, bool), np.zeros(B, bool)
-    obs_hist, act_hist, rew_hist = [[o.copy()] for o in obs], [[a] for a in active], [[] for _ in range(B)]
-    hook = relay_hook(task, graph, start_node) if single_node else None
-    frames = [[(0, e.render())] for e in env_list] if frame_every else None
-    t = 0
-    while alive.any():
-        stepped = alive.copy()
-        actions = np.zeros((B, env_list[0].action_space.shape[0]), np.float32)
-        for k in np.unique(active[stepped]):
-            idx = np.flatnonzero(stepped & (active == k))
-            actions[idx] = graph[k].agent.act(obs[idx], deterministic, gen)
-        env_end = np.zeros(B, bool)
-        for i in np.flatnonzero(stepped):
-            a = np.clip(actions[i], env_list[i].action_space.low, env_list[i].action_space.high)
-            obs[i], r, term, trunc, _ = env_list[i].step(a)
-            ret[i], disc[i] = ret[i] + r, disc[i] + gamma ** t * r
-            rew_hist[i].append(r)
-            failed[i] |= term
-            env_end[i] = term or trunc
-        if single_node:
-            ended, bonus = hook(obs)
-            ended &= stepped & ~failed  # a failure pays no relay bonus
-            for i in np.flatnonzero(ended):
-                disc[i] += gamma ** t * bonus[i]
-                rew_hist[i][-1] += bonus[i]
-            if _uses_t0(graph[start_node]):
-                failed |= ended  # T_0's extra condition is a failure ...
-            else:
-                handed |= ended  # ... a hand-over is not
-            env_end |= ended
-        else:
-            active = _switch(task, graph, active, obs, rng, allowed)
-        for i in np.flatnonzero(stepped):
-            obs_hist[i].append(obs[i].copy())
-            act_hist[i].append(active[i])
-            if frame_every and ((t + 1) % frame_every == 0 or env_end[i]):
-                frames[i].append((t + 1, env_list[i].render()))
-        alive = stepped & ~env_end
-        t += 1
-    for e in env_list:
-        e.close()
-    obs_arr = [np.array(h) for h in obs_hist]
-    return Rollouts(ret, disc, failed, handed, task.success, np.array([len(r) for r in rew_hist]),
-                    np.array([h[0] for h in obs_arr]), obs_arr, [np.array(a) for a in act_hist],
-                    [np.array(r) for r in rew_hist], frames, np.asarray(starts))
-
-
 def depth(graph: list[Node], k: int) -> int:
     """Hand-overs from node k to its root (0 for a root)."""
     n = 0
     while graph[k].parent is not None:
         k, n = graph[k].parent, n + 1
     return n
-
-
-def start_nodes(task: Task, graph: list[Node], obs: np.ndarray, allowed: np.ndarray) -> np.ndarray:
-    """Execution's first node for each observation (B, obs_dim), among the `allowed` entries.
-
-    task.start_rule "value" (the paper, "Applying Relay Networks"): the node whose V(s) is
-    highest. "zone" (our addition, for Alg. 2's graphs): of the nodes whose good zone holds
-    s, the one fewest hand-overs from its root, the highest V among equals; the highest V
-    where no zone holds s. Each level's V carries alpha times its parent's, so the values of
-    chains of different depth are not comparable (on the hopper with two chains the deep,
-    failing chain always had the highest V). Within one chain the two rules differ only where
-    an ancestor's zone holds s but the zone in between does not.
-    """
-    if task.start_rule not in ("value", "zone"):
-        raise RelayError(f"task.start_rule must be 'value' or 'zone', got {task.start_rule!r}")
-    first = np.flatnonzero(allowed)
-    if task.start_rule == "value":
-        return first[np.argmax(np.stack([value(graph[k], obs) for k in first]), axis=0)]
-    zone, v = (np.stack(z) for z in zip(*(in_zone(task, graph[k], obs) for k in first)))  # (K, B)
-    rank = np.where(zone, np.array([depth(graph, k) for k in first])[:, None], len(graph))  # outside: last
-    return first[np.argmax(np.where(rank == rank.min(0), v, -np.inf), axis=0)]
-
-
-def edges_of(graph: list[Node]) -> dict[int, list[int]]:
-    """Alg. 2's merged nodes: node j -> the graph entries that are its edges, [j, e, ...] (an
-    entry e with e.edge_of == j starts from j's rho and relays to another chain)."""
-    out = {}
-    for e, n in enumerate(graph):
-        if n.edge_of is not None:
-            out.setdefault(n.edge_of, [n.edge_of]).append(e)
-    return out
-
-
-def _choose_edge(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray, entered: np.ndarray,
-                 rng: np.random.Generator, allowed: np.ndarray | None = None) -> np.ndarray:
-    """Where control has just `entered` (B,) a merged node, pick which of its edges (which
-    parent's strategy) to follow: the one whose V(s) is highest, or one at random (Alg. 2,
-    task.edge_choice), among the `allowed` entries (K,) bool. Elsewhere `active` is unchanged."""
-    if task.edge_choice not in ("value", "random"):
-        raise RelayError(f"task.edge_choice must be 'value' or 'random', got {task.edge_choice!r}")
-    active = active.copy()
-    for j, entries in edges_of(graph).items():
-        idx = np.flatnonzero(entered & np.isin(active, entries))
-        entries = [e for e in entries if allowed is None or allowed[e]]
-        if not len(idx) or not entries:
-            continue
-        if task.edge_choice == "value":
-            active[idx] = np.asarray(entries)[np.argmax(np.stack([value(graph[e], obs[idx]) for e in entries]), 0)]
-        else:
-            active[idx] = rng.choice(entries, size=len(idx))
-    return active
-
-
-def _hand_over(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray,
-               rng: np.random.Generator | None = None, allowed: np.ndarray | None = None) -> np.ndarray:
-    """Move control to the parent while the state is in the parent's zone, V_parent(s) >
-    V-bar_parent (execution rule); a merged parent then picks its edge (Alg. 2)."""
-    active = active.copy()
-    for _ in range(len(graph)):
-        parents = np.array([-1 if graph[k].parent is None else graph[k].parent for k in active])
-        moved = np.zeros(len(active), bool)
-        for p in np.unique(parents[parents >= 0]):
-            idx = np.flatnonzero(parents == p)
-            good = in_zone(task, graph[p], obs[idx])[0]
-            active[idx[good]] = p
-            moved[idx[good]] = True
-        if not moved.any():
-            break
-        active = _choose_edge(task, graph, active, obs, moved, rng or np.random.default_rng(0), allowed)
-    return active
-
-
-def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray,
-            rng: np.random.Generator | None = None, allowed: np.ndarray | None = None) -> np.ndarray:
-    """The execution rule of task.switching.
-
-    "parent": hand over to the parent while V_parent(s) > V-bar_parent.
-    "any" (the paper's non-parent switching, used for its humanoid): in addition, when the
-    active node's own V(s) <= V-bar (its state left its good zone, which also happens to a
-    root, which has no parent to hand over to), switch to the node whose V(s) is highest,
-    then apply the parent rule again.
-    "max" (the NR baseline's rule): the node whose V(s) is highest, at every step.
-    """
-    if task.switching not in ("parent", "any", "max"):
-        raise RelayError(f"task.switching must be 'parent', 'any' or 'max', got {task.switching!r}")
-    active = _hand_over(task, graph, active, obs, rng, allowed)
-    if task.switching == "any" and len(graph) > 1:
-        zone, v = zip(*(in_zone(task, n, obs) for n in graph))
-        zone, v = np.stack(zone), np.stack(v)  # (K, B)
-        left = ~zone[active, np.arange(len(obs))]
-        active[left] = np.argmax(v[:, left], axis=0)
-        active = _hand_over(task, graph, active, obs, rng, allowed)
-    elif task.switching == "max":  # NR's execution: the policy of the highest V, every step
-        active = np.argmax(np.stack([value(n, obs) for n in graph]), axis=0)
-    return active
-
-
-def execute(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_node: int | None = None,
-            env_kwargs: dict | None = None, among: list[int] | None = None) -> Rollouts:
-    """Run the relay graph from each start (deterministic policies), in the original task's
-    env or in task.make_env(**env_kwargs); `among`: start only at these nodes (one chain)."""
-    return _rollouts(task, graph, starts, seed, start_node, single_node=False, env_kwargs=env_kwargs or {},
-                     among=among)
-
-
-def evaluate(task: Task, graph: list[Node], seed: int, n: int | None = None,
-             among: list[int] | None = None) -> Rollouts:
-    """The graph (or the chain `among`) from the ORIGINAL rho on `n` seeded starts (default
-    task.eval_episodes)."""
-    rng = np.random.default_rng(seed)
-    starts = task.sample_states(task.mu_rho, task.sigma_rho, n or task.eval_episodes, rng)
-    return execute(task, graph, starts, seed, among=among)
 
 
 # ---------------------------------------------------------------------------------------
@@ -699,8 +281,8 @@ def compute_threshold(task: Task, graph: list[Node], k: int, seed: int) -> dict:
     labelled good or bad by their returns; `set_threshold` does line 14."""
     node = graph[k]
     rng = np.random.default_rng(seed)
-    starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.threshold_samples, rng)  # line 3
-    ro = _rollouts(task, graph, starts, seed, k, single_node=True)  # line 4
+    starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.schedule.threshold_samples, rng)  # line 3
+    ro = rollout_node(task, graph, k, starts, seed)  # line 4
     R = ro.discounted  # line 5: R_i = J(tau_i)
     # line 6; if every rollout failed (a node that did not learn), we fall back to the mean
     # of all returns so that "good" still means "better than average" (not in the paper)
@@ -718,8 +300,7 @@ def set_threshold(task: Task, node: Node, th: dict) -> None:
     v = value(node, th["start_obs"])
     node.v_bar = best_split(v, th["good"])
     node.zone = th["starts"][v > node.v_bar]
-    node.w = task.w if task.w is not None else appendix_d_w(v[th["good"]] if th["good"].any() else v,
-                                                              node.mu, task.mu_rho, task.difference)
+    node.w = appendix_d_w(v[th["good"]] if th["good"].any() else v, node.mu, task.mu_rho, task.difference)
     node.alg3 = th
 
 
@@ -799,6 +380,21 @@ def next_mu_rho(V: Callable[[torch.Tensor], torch.Tensor], v_bar: float, x0: np.
     return res.x, info
 
 
+def value_of_state(task: Task, node: Node) -> Callable[[torch.Tensor], torch.Tensor]:
+    """V_k as a differentiable function of the state, through task.obs_of_state."""
+    def V(s):
+        return node.agent.value(task.obs_of_state(s, torch).float()[None])[0].double()
+    return V
+
+
+def eq3_starts(task: Task, node: Node, n: int = 8) -> np.ndarray:
+    """Starting points of Eq. 3's search: mu_k and the n - 1 members of node k's sampled
+    good zone closest to mu_rho, (<= n, d)."""
+    zone = node.zone if node.zone is not None and len(node.zone) else np.zeros((0, len(node.mu)))
+    nearest = zone[np.argsort(np.sum(task.difference(zone, task.mu_rho) ** 2, axis=1))[:n - 1]]
+    return np.vstack([node.mu[None], nearest])
+
+
 def trust_constraint(task: Task, node: Node) -> Callable:
     """The zone's trust test of `in_zone` as C(s) >= 0 for Eq. 3: every observation entry
     within task.trust_z std of what node k trained on, 2 * obs_dim linear constraints
@@ -831,13 +427,6 @@ def solve_eq3(task: Task, node: Node) -> tuple[np.ndarray, dict]:
     return mu, info
 
 
-def value_of_state(task: Task, node: Node) -> Callable[[torch.Tensor], torch.Tensor]:
-    """V_k as a differentiable function of the state, through task.obs_of_state."""
-    def V(s):
-        return node.agent.value(task.obs_of_state(s, torch).float()[None])[0].double()
-    return V
-
-
 # ---------------------------------------------------------------------------------------
 # Eq. 4: relay objective. T_{k+1} = T + (V_k(s) > V-bar_k); bonus alpha * V_k(s_tf) on hand-over
 # ---------------------------------------------------------------------------------------
@@ -866,6 +455,20 @@ def relay_hook(task: Task, graph: list[Node], k: int):
     return hook
 
 
+def require_positive_bonus(parent: Node) -> None:
+    """Eq. 4 pays alpha * V_parent(s_tf) for a hand-over into the parent's zone V_parent >
+    V-bar_parent, and nothing for a failure: the bonus must be a reward, so V-bar_parent > 0.
+    With returns below 0 it is a penalty and children learn to avoid the hand-over (the
+    paper's tasks all have rewards >= 0), so such a task is refused, with what to change."""
+    if not parent.v_bar > 0:
+        raise RelayError(f"Eq. 4's relay bonus alpha * V needs returns above 0, but V-bar of the parent node is "
+                         f"{parent.v_bar:.3g}: shift the task's rewards up by a constant so that every step's "
+                         "reward is >= 0 (e.g. gymnasium.wrappers.TransformReward) and train again")
+
+
+# ---------------------------------------------------------------------------------------
+# PolicySearch (Alg. 1 lines 5, 14), the additional value regression, ComputeThreshold (6, 15)
+# ---------------------------------------------------------------------------------------
 class StartFrom(gym.Wrapper):
     """Starts every episode from a state drawn from N(mu, diag(sigma^2)) (a node's rho_k)."""
 
@@ -881,16 +484,13 @@ class StartFrom(gym.Wrapper):
         return self.task.reset_to(self.env, s, seed), {}
 
 
-# ---------------------------------------------------------------------------------------
-# Alg. 1 LearnRelayNetworks
-# ---------------------------------------------------------------------------------------
 def check_rate(task: Task, ro: Rollouts) -> float:
-    """The success rate of a node's check (its chain from rho_k): task.check_success on each
+    """The success rate of a node's check (its chain from rho_k): task.schedule.check_success on each
     episode, or task.success (ro.success) when the task sets none. Alg. 1's line-10 check from
     rho and every reported result use task.success."""
-    if task.check_success is None:
+    if task.schedule.check_success is None:
         return float(ro.success.mean())
-    return float(np.mean([task.check_success(o, bool(f)) for o, f in zip(ro.obs, ro.failed)]))
+    return float(np.mean([task.schedule.check_success(o, bool(f)) for o, f in zip(ro.obs, ro.failed)]))
 
 
 def node_seed(seed: int, k: int) -> int:
@@ -923,17 +523,6 @@ def restore(node: Node, snap: tuple) -> None:
     node.v_bar, node.zone, node.w = snap[1:]
 
 
-def require_positive_bonus(parent: Node) -> None:
-    """Eq. 4 pays alpha * V_parent(s_tf) for a hand-over into the parent's zone V_parent >
-    V-bar_parent, and nothing for a failure: the bonus must be a reward, so V-bar_parent > 0.
-    With returns below 0 it is a penalty and children learn to avoid the hand-over (the
-    paper's tasks all have rewards >= 0), so such a task is refused, with what to change."""
-    if not parent.v_bar > 0:
-        raise RelayError(f"Eq. 4's relay bonus alpha * V needs returns above 0, but V-bar of the parent node is "
-                         f"{parent.v_bar:.3g}: shift the task's rewards up by a constant so that every step's "
-                         "reward is >= 0 (e.g. gymnasium.wrappers.TransformReward) and train again")
-
-
 @one_torch_thread
 def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray, parent: int | None, seed: int,
                log=print, budget: int | None = None, label: str | None = None, uses_t0: bool = True,
@@ -947,7 +536,7 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
     is called after every PPO update (testing curves). Appends the node to `graph` (while
     training, so that the hook sees it) and returns it.
 
-    Our addition: every task.node_eval_every updates the node's chain is checked from rho_k
+    Our addition: every task.schedule.node_eval_every updates the node's chain is checked from rho_k
     (`check_rate`); the node is done when two checks in a row reach the bar. A node that is
     not done keeps the policy of its best check (PPO runs peak and collapse), and its parent
     goes back to the V_parent and V-bar_parent that check ran against (see `train_policy`)."""
@@ -965,15 +554,15 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
                 t0=uses_t0 and parent is None, env_kwargs=env_kwargs)
     graph.append(node)
     label = label or f"node {k}"
-    train_policy(task, graph, seed, budget or (task.root_steps if parent is None else task.node_steps), label, log,
+    train_policy(task, graph, seed, budget or (task.schedule.root_steps if parent is None else task.schedule.node_steps), label, log,
                  early_stop, on_update)
     # "additional regression on the value function" (paper, Analyses): fit V_k to the
     # returns of the final deterministic policy under T_k, which is what execution runs.
     rng = np.random.default_rng(seed + 3)
-    starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.regression_episodes, rng)
-    ro = _rollouts(task, graph, starts, seed + 3, k, single_node=True)
+    starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.schedule.regression_episodes, rng)
+    ro = rollout_node(task, graph, k, starts, seed + 3)
     obs, targets = regression_targets(task, node, ro)
-    v_net_before = copy.deepcopy(agent.v) if task.confusion_episodes else None
+    v_net_before = copy.deepcopy(agent.v) if task.schedule.confusion_episodes else None
     before, after = fit_value(agent, obs, targets, seed=seed)
     th = compute_threshold(task, graph, k, seed + 4)
     set_threshold(task, node, th)
@@ -989,28 +578,23 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
                  early_stop: bool = True, on_update: Callable[[int], None] | None = None) -> None:
     """PPO on the last node of `graph` under T_k and Eq. 4, with its checks from rho_k.
 
-    Our addition (every task): V_parent is refitted at every check to the returns that
-    followed the child's hand-overs (`handover_targets`), and V-bar_parent is recomputed for
-    the refitted V from Alg. 3's own labelled starts (`set_threshold`): the zone the child
-    hands over into is always the one V_parent's threshold defines. The policy kept at the end
-    (the last, if the node is done at that check, else the best-checked) comes back with the
+    Our addition (every task): at every check V_parent is refitted to the returns that
+    followed the child's hand-overs (`refit_parent`), and V-bar_parent is recomputed for the
+    refitted V from Alg. 3's own labelled starts (`set_threshold`): the zone the child hands
+    over into is always the one V_parent's threshold defines. The policy kept at the end (the
+    last, if the node is done at that check, else the best-checked) comes back with the
     parent as that check saw it."""
     k, node = len(graph) - 1, graph[-1]
-    parent = node.parent
-    p = None if parent is None else graph[parent]
-    handover_data = None
-    if p is not None:
-        # the parent's own regression data, so that fitting it to hand-over states does not
-        # make it forget its own start distribution
-        own = _rollouts(task, graph, task.sample_states(p.mu, math.sqrt(1.5) * p.sigma, task.regression_episodes,
-                                                        np.random.default_rng(seed + 6)), seed + 6, parent, True)
-        handover_data = [regression_targets(task, p, own)]
-    env_kwargs = node.env_kwargs
-    fns = [lambda: StartFrom(task.make_env(**env_kwargs), task, node.mu, node.sigma) for _ in range(task.ppo.n_envs)]
+    p = None if node.parent is None else graph[node.parent]
+    # the parent's own regression data, so that fitting it to hand-over states does not make
+    # it forget its own start distribution
+    parent_data = None if p is None else [regression_targets(task, p, rollout_node(
+        task, graph, node.parent, task.sample_states(p.mu, math.sqrt(1.5) * p.sigma, task.schedule.regression_episodes,
+                                                     np.random.default_rng(seed + 6)), seed + 6))]
+    fns = [lambda: StartFrom(task.make_env(**node.env_kwargs), task, node.mu, node.sigma) for _ in range(task.ppo.n_envs)]
     ppo = PPO(fns, task.ppo, agent=node.agent, step_hook=relay_hook(task, graph, k), seed=seed)
-    bar = task.node_success
-    ended_by = "hand-over" if parent is not None else "T0-end" if node.t0 else ""
-    rho_name = f"rho_{k}" if node.t0 or parent is not None else "rho"
+    ended_by = "hand-over" if p is not None else "T0-end" if node.t0 else ""
+    rho_name = f"rho_{k}" if node.t0 or p is not None else "rho"
     eval_rng = np.random.default_rng(seed + 1)
     best = {"rate": -1.0, "update": 0, "from": 0, "snap": None}  # the best-checked policy so far
     last = {"rate": -1.0, "update": -1, "snap": None, "streak": 0, "final": 0}  # the last check; the last update
@@ -1019,34 +603,22 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
         if on_update is not None:
             on_update(info["samples"])
         last["final"] = info["update"]
-        line = (f"[{label}] update {info['update']:3d}/{info['n_updates']}  samples {info['samples']:8,d}  "
-                f"return {info['mean_return']:10.1f}  "
-                + (f"{ended_by:>9} {100 * info['hook_end_rate']:5.1f}%  " if ended_by else "")
-                + f"{info['steps_per_s']:6.0f} steps/s")
-        if info["update"] % task.node_eval_every:
+        line = progress_line(label, info, ended_by)
+        if info["update"] % task.schedule.node_eval_every:
             if info["update"] % 5 == 0:
                 log(line)
             return False
-        starts = task.sample_states(node.mu, node.sigma, task.node_eval_episodes, eval_rng)
-        ro = execute(task, graph, starts, seed + 2, start_node=k, env_kwargs=env_kwargs)  # in its own physics
+        starts = task.sample_states(node.mu, node.sigma, task.schedule.node_eval_episodes, eval_rng)
+        ro = execute(task, graph, starts, seed + 2, start_node=k, env_kwargs=node.env_kwargs)  # in its own physics
         rate = check_rate(task, ro)
         last.update(rate=rate, update=info["update"], snap=(snapshot(node), None if p is None else snapshot(p)),
-                    streak=last["streak"] + 1 if rate >= bar else 0)
+                    streak=last["streak"] + 1 if rate >= task.schedule.node_success else 0)
         log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%" + _handover_calibration(task, graph, k, ro))
         if rate > best["rate"]:
             best.update(rate=rate, update=info["update"], snap=last["snap"])
-        if handover_data is not None:  # our addition: V_parent learns what it gets there
-            handover_data.append(handover_targets(task, graph, k, ro))
-            X, Y = (np.concatenate(z) for z in zip(*handover_data))
-            fit_value(p.agent, X, Y, seed=seed + info["update"])
-            set_threshold(task, p, p.alg3)
-        if info["samples"] < task.min_steps:  # patience counts from min_steps on: one lucky early check
-            best["from"] = info["update"]     # (4 of 16) must not end a node whose success is sparse
-        stalled = (task.patience is not None and
-                   info["update"] - max(best["update"], best["from"]) >= task.patience * task.node_eval_every)
-        if early_stop and stalled:
-            log(f"[{label}] no better chain success for {task.patience} checks: stopping")
-        return early_stop and (last["streak"] >= 2 and info["samples"] >= task.min_steps or stalled)
+        if parent_data is not None:
+            refit_parent(task, graph, k, ro, parent_data, seed + info["update"])
+        return early_stop and node_stops(task, info, best, last, label, log)
 
     try:
         ppo.learn(budget, callback)
@@ -1055,6 +627,42 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
     node.samples = ppo.samples
     node.done = last["streak"] >= 2
     kept = last if node.done and last["update"] == last["final"] else best
+    keep_checked(node, p, kept, best, last, label, log)
+
+
+def progress_line(label: str, info: dict, ended_by: str) -> str:
+    return (f"[{label}] update {info['update']:3d}/{info['n_updates']}  samples {info['samples']:8,d}  "
+            f"return {info['mean_return']:10.1f}  "
+            + (f"{ended_by:>9} {100 * info['hook_end_rate']:5.1f}%  " if ended_by else "")
+            + f"{info['steps_per_s']:6.0f} steps/s")
+
+
+def refit_parent(task: Task, graph: list[Node], k: int, ro: Rollouts, data: list, seed: int) -> None:
+    """Our addition: V_parent learns what it gets where the child hands over (`handover_targets`
+    of the check's rollouts `ro`, added to `data`), then V-bar_parent for the refitted V."""
+    p = graph[graph[k].parent]
+    data.append(handover_targets(task, graph, k, ro))
+    X, Y = (np.concatenate(z) for z in zip(*data))
+    fit_value(p.agent, X, Y, seed=seed)
+    set_threshold(task, p, p.alg3)
+
+
+def node_stops(task: Task, info: dict, best: dict, last: dict, label: str, log) -> bool:
+    """Our addition: a node is done when two checks in a row reach task.schedule.node_success (not
+    before task.schedule.min_steps), or stalls after task.schedule.patience checks without a better one."""
+    if info["samples"] < task.schedule.min_steps:  # patience counts from min_steps on: one lucky early check
+        best["from"] = info["update"]     # (4 of 16) must not end a node whose success is sparse
+    stalled = (task.schedule.patience is not None and
+               info["update"] - max(best["update"], best["from"]) >= task.schedule.patience * task.schedule.node_eval_every)
+    if stalled:
+        log(f"[{label}] no better chain success for {task.schedule.patience} checks: stopping")
+    return last["streak"] >= 2 and info["samples"] >= task.schedule.min_steps or stalled
+
+
+def keep_checked(node: Node, p: Node | None, kept: dict, best: dict, last: dict, label: str, log) -> None:
+    """Our addition (keep-best per node): restore the policy of check `kept` (the last if the
+    node is done there, else the best: PPO runs peak and collapse), and its parent as that
+    check saw it."""
     if kept["snap"] is not None:
         restore(node, kept["snap"][0])
         if p is not None:
@@ -1065,54 +673,19 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
     node.node_check = None if kept["snap"] is None else kept["rate"]
 
 
-TRY_SEED = 500_009  # try r of a node trains with seed + r * TRY_SEED (try 0: the node's own seed)
-
-
-def train_node_tries(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray, parent: int | None,
-                     seed: int, log=print, on_update_for: Callable[[int], Callable | None] | None = None,
-                     **kw) -> Node:
-    """Our addition (Task.node_tries): PolicySearch (Alg. 1 line 14) for a node k >= 1, run
-    again from a fresh policy with another seed when it ends not done (its checks from rho_k
-    never reached node_success twice in a row), up to task.node_tries runs in all.
-
-    Why: whether PPO finds the hand-over at all varies from seed to seed (the walker from
-    supine, README). Kept: the first try that is done, else the try with the best check from
-    rho_k (the earlier of equals), with its parent's V as that try's hand-over regression left
-    it (each try starts from the parent as it was before the first). The node's samples and
-    seconds count every try; `on_update_for(spent)` gives each try's on_update, `spent` the
-    samples of the tries before it. The root and task.node_tries = 1 train once, as train_node."""
-    if parent is None or task.node_tries <= 1:
-        return train_node(task, graph, mu, sigma, parent, seed, log,
-                          on_update=None if on_update_for is None else on_update_for(0), **kw)
-    before = snapshot(graph[parent])
-    label = kw.pop("label", None) or f"node {len(graph)}"
-    tries: list[tuple[Node, dict]] = []
-    for r in range(task.node_tries):
-        if r:
-            last = tries[-1][0]
-            log(f"[{label}] not done (its best check from its rho {100 * (last.node_check or 0):.1f}%): try {r + 1} of "
-                f"{task.node_tries} from a fresh policy, seed {seed + r * TRY_SEED}")
-            graph.pop()
-            restore(graph[parent], before)
-        spent = sum(n.samples for n, _ in tries)
-        node = train_node(task, graph, mu, sigma, parent, seed + r * TRY_SEED, log, label=label,
-                          on_update=None if on_update_for is None else on_update_for(spent), **kw)
-        tries.append((node, snapshot(graph[parent])))
-        if node.done:
-            break
-    def rank(r):  # done first, then the best check from rho_k (never checked: lowest), then the earlier
-        n = tries[r][0]
-        return bool(n.done), -1.0 if n.node_check is None else n.node_check, -r
-    r = max(range(len(tries)), key=rank)
-    node, state = tries[r]
-    graph[-1] = node
-    restore(graph[parent], state)
-    node.samples, node.seconds = sum(n.samples for n, _ in tries), sum(n.seconds for n, _ in tries)
-    node.tries = len(tries)
-    if len(tries) > 1:
-        log(f"[{label}] keeping try {r + 1} of {len(tries)} (check from its rho {100 * (node.node_check or 0):.1f}%, "
-            f"{'done' if node.done else 'not done'}); {node.samples:,d} samples in all")
-    return node
+def regression_targets(task: Task, node: Node, ro: Rollouts) -> tuple[np.ndarray, np.ndarray]:
+    """(obs, discounted return-to-go) of every step of single-node rollouts; a rollout cut
+    by the time limit is bootstrapped with V at the cut, as in training."""
+    gamma, X, Y = task.ppo.gamma, [], []
+    for obs, rew, failed, handed in zip(ro.obs, ro.rewards, ro.failed, ro.handed):
+        g = 0.0 if failed or handed else float(value(node, obs[-1:])[0])
+        out = np.zeros(len(rew))
+        for t in reversed(range(len(rew))):
+            g = rew[t] + gamma * g
+            out[t] = g
+        X.append(obs[:-1])
+        Y.append(out)
+    return np.concatenate(X), np.concatenate(Y)
 
 
 def handover_segments(task: Task, graph: list[Node], k: int, ro: Rollouts) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -1170,14 +743,14 @@ def _handover_calibration(task: Task, graph: list[Node], k: int, ro: Rollouts) -
 def confusion_matrices(task: Task, graph: list[Node], k: int, v_net_before: torch.nn.Module, th: dict,
                        seed: int) -> dict:
     """Paper Fig. 3c/d: "V_k(s) > V-bar_k" as a predictor of "the rollout from s is not
-    ended by a failure condition", over task.confusion_episodes fresh single-node rollouts
+    ended by a failure condition", over task.schedule.confusion_episodes fresh single-node rollouts
     from 1.5 Sigma_k, with V before and after the additional value regression (each with its
     own Alg. 3 threshold, from the same Alg. 3 rollouts). Rows: predicted good/bad;
     columns: not failed/failed."""
     node = graph[k]
     rng = np.random.default_rng(seed)
-    starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.confusion_episodes, rng)
-    ro = _rollouts(task, graph, starts, seed, k, single_node=True)
+    starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.schedule.confusion_episodes, rng)
+    ro = rollout_node(task, graph, k, starts, seed)
     ok = ~ro.failed
     after_v = value(node, ro.start_obs)
     v_net_after, node.agent.v = node.agent.v, v_net_before  # V before the regression, for a moment
@@ -1193,151 +766,183 @@ def confusion_matrices(task: Task, graph: list[Node], k: int, v_net_before: torc
     return out
 
 
-def regression_targets(task: Task, node: Node, ro: Rollouts) -> tuple[np.ndarray, np.ndarray]:
-    """(obs, discounted return-to-go) of every step of single-node rollouts; a rollout cut
-    by the time limit is bootstrapped with V at the cut, as in training."""
-    gamma, X, Y = task.ppo.gamma, [], []
-    for obs, rew, failed, handed in zip(ro.obs, ro.rewards, ro.failed, ro.handed):
-        g = 0.0 if failed or handed else float(value(node, obs[-1:])[0])
-        out = np.zeros(len(rew))
-        for t in reversed(range(len(rew))):
-            g = rew[t] + gamma * g
-            out[t] = g
-        X.append(obs[:-1])
-        Y.append(out)
-    return np.concatenate(X), np.concatenate(Y)
+TRY_SEED = 500_009  # try r of a node trains with seed + r * TRY_SEED (try 0: the node's own seed)
 
 
-def eq3_starts(task: Task, node: Node, n: int = 8) -> np.ndarray:
-    """Starting points of Eq. 3's search: mu_k and the n - 1 members of node k's sampled
-    good zone closest to mu_rho, (<= n, d)."""
-    zone = node.zone if node.zone is not None and len(node.zone) else np.zeros((0, len(node.mu)))
-    nearest = zone[np.argsort(np.sum(task.difference(zone, task.mu_rho) ** 2, axis=1))[:n - 1]]
-    return np.vstack([node.mu[None], nearest])
+def train_node_tries(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray, parent: int | None,
+                     seed: int, log=print, on_update_for: Callable[[int], Callable | None] | None = None,
+                     **kw) -> Node:
+    """Our addition (Schedule.node_tries): PolicySearch (Alg. 1 line 14) for a node k >= 1, run
+    again from a fresh policy with another seed when it ends not done (its checks from rho_k
+    never reached node_success twice in a row), up to task.schedule.node_tries runs in all.
+
+    Why: whether PPO finds the hand-over at all varies from seed to seed (the walker from
+    supine, README). Kept: the first try that is done, else the try with the best check from
+    rho_k (the earlier of equals), with its parent's V as that try's hand-over regression left
+    it (each try starts from the parent as it was before the first). The node's samples and
+    seconds count every try; `on_update_for(spent)` gives each try's on_update, `spent` the
+    samples of the tries before it. The root and task.schedule.node_tries = 1 train once, as train_node."""
+    if parent is None or task.schedule.node_tries <= 1:
+        return train_node(task, graph, mu, sigma, parent, seed, log,
+                          on_update=None if on_update_for is None else on_update_for(0), **kw)
+    before = snapshot(graph[parent])
+    label = kw.pop("label", None) or f"node {len(graph)}"
+    tries: list[tuple[Node, dict]] = []
+    for r in range(task.schedule.node_tries):
+        if r:
+            last = tries[-1][0]
+            log(f"[{label}] not done (its best check from its rho {100 * (last.node_check or 0):.1f}%): try {r + 1} of "
+                f"{task.schedule.node_tries} from a fresh policy, seed {seed + r * TRY_SEED}")
+            graph.pop()
+            restore(graph[parent], before)
+        spent = sum(n.samples for n, _ in tries)
+        node = train_node(task, graph, mu, sigma, parent, seed + r * TRY_SEED, log, label=label,
+                          on_update=None if on_update_for is None else on_update_for(spent), **kw)
+        tries.append((node, snapshot(graph[parent])))
+        if node.done:
+            break
+    def rank(r):  # done first, then the best check from rho_k (never checked: lowest), then the earlier
+        n = tries[r][0]
+        return bool(n.done), -1.0 if n.node_check is None else n.node_check, -r
+    r = max(range(len(tries)), key=rank)
+    node, state = tries[r]
+    graph[-1] = node
+    restore(graph[parent], state)
+    node.samples, node.seconds = sum(n.samples for n, _ in tries), sum(n.seconds for n, _ in tries)
+    node.tries = len(tries)
+    if len(tries) > 1:
+        log(f"[{label}] keeping try {r + 1} of {len(tries)} (check from its rho {100 * (node.node_check or 0):.1f}%, "
+            f"{'done' if node.done else 'not done'}); {node.samples:,d} samples in all")
+    return node
+
+
+# ---------------------------------------------------------------------------------------
+# Alg. 1 LearnRelayNetworks, and MANUAL mode
+# ---------------------------------------------------------------------------------------
+class Training:
+    """What Alg. 1, Alg. 2 and MANUAL share: the graph Gamma so far, its run folder, the seed,
+    the log and what watches the training (a testing curve)."""
+
+    def __init__(self, task: Task, out: Path, seed: int, log, mode: str, curve, merge: bool | None, graph: list):
+        self.task, self.out, self.seed, self.log, self.mode = task, out, seed, log, mode
+        self.curve, self.merge, self.graph = curve, merge, graph
+
+    def watch(self, spent: int = 0):
+        """train_node's on_update for the node about to train (spent: samples of its earlier tries)."""
+        return None if self.curve is None else self.curve.watch(self.graph, sum(n.samples for n in self.graph) + spent)
+
+    def save(self, out: Path | None = None) -> None:
+        save_graph(self.task, self.graph, out or self.out, self.seed, mode=self.mode,
+                   merge=None if out is not None else self.merge)
+
+    def finished(self, chain: int) -> int:
+        """Checkpoint the node just trained (Alg. 1 lines 7-8, 16-17: add node and edge), in `chain`."""
+        self.graph[-1].chain = chain
+        self.save()
+        return len(self.graph) - 1
+
+    def check(self, chain: list[int], name: str) -> float:
+        """Alg. 1 line 10: the success rate of the graph (the chain's entries) from the original rho."""
+        k = chain[-1]
+        ev = evaluate(self.task, self.graph, self.seed + 100_000 + k, self.task.schedule.eval_episodes, among=chain)
+        self.graph[k].check = float(ev.success.mean())
+        self.save()
+        self.log(f"{name} of {len(chain)} node(s): success from rho {100 * ev.success.mean():.0f}% "
+                 f"(mean return {ev.returns.mean():.1f})")
+        return self.graph[k].check
+
+    def next_rho(self, k: int) -> np.ndarray:
+        """Alg. 1 line 12 (Alg. 2 line 14): mu of rho_{k+1} from Eq. 3, over node k's V."""
+        node = self.graph[k]
+        mu, info = solve_eq3(self.task, node)
+        self.log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{len(self.graph)} = {np.round(mu, 3).tolist()}  V_{k} = "
+                 f"{info['v']:.1f} (V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}"
+                 + (f" (re-solved inside the zone's trust region, trust_z {self.task.trust_z:g})"
+                    if info["trust_resolved"] else ""))
+        return mu
 
 
 @one_torch_thread
 def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = False, max_nodes: int | None = None,
-                         log=print, mode: str | None = None, curve: "TestingCurve | None" = None,
-                         chains: int | None = None, merge: bool = True) -> list[Node]:
-    """Alg. 1 (mode "auto"), or MANUAL mode: the same loop with the nodes' rho_k, parents and
-    env options taken from task.subtasks instead of from Eq. 3. With `chains`: Alg. 2
-    (Appendix A), that many chains from the roots task.chain_roots, each chain merged into a
-    node of an earlier chain when Eq. 3 proposes a rho close to that node's (merge=False:
-    the same chains unmerged, the paper's Gamma'). Alg. 1 is Alg. 2 with one chain from
-    rho_0. Checkpoints every finished node in `out`; resumes from there if asked. `curve`:
-    record a testing curve while training. `max_nodes`: per chain."""
+                         log=print, mode: str | None = None, curve=None, chains: int | None = None,
+                         merge: bool = True) -> list[Node]:
+    """Alg. 1 (mode "auto", `alg1`); MANUAL mode (`learn_manual`: the nodes' rho_k, parents and
+    env options from task.subtasks instead of Eq. 3); with `chains`, Alg. 2 (Appendix A,
+    `learn_multi_relay_networks`; merge=False: the same chains unmerged, the paper's Gamma').
+    Checkpoints every finished node in `out` and resumes from there if asked. `curve`: an
+    object whose watch(graph, samples_before) gives train_node's on_update (the testing
+    curves of experiments/baselines.py). `max_nodes`: per chain. Returns the graph handed out."""
     mode = mode or task.mode
-
-    def watch(spent: int = 0):  # spent: samples of this node's earlier tries (Task.node_tries)
-        return None if curve is None else curve.watch(graph, sum(n.samples for n in graph) + spent)
     if mode not in ("auto", "manual"):
         raise RelayError(f"mode must be 'auto' or 'manual', got {mode!r}")
     if mode == "manual" and not task.subtasks:
         raise RelayError(f"task {task.name!r} lists no subtasks, so it has no MANUAL mode")
     if chains is not None and mode == "manual":
         raise RelayError("--chains is Alg. 2 over Eq. 3's chains; MANUAL mode lists its own subtasks")
-    if chains is not None and chains > len(task.chain_roots):
-        raise RelayError(f"task {task.name!r} lists {len(task.chain_roots)} chain root(s) (Task.chain_roots), "
+    if chains is not None and chains > len(task.alg2.roots):
+        raise RelayError(f"task {task.name!r} lists {len(task.alg2.roots)} chain root(s) (Alg2.roots), "
                          f"--chains {chains} asks for more")
-    max_nodes = max_nodes or (len(task.subtasks) if mode == "manual" else task.max_nodes)
+    max_nodes = max_nodes or (len(task.subtasks) if mode == "manual" else task.schedule.max_nodes)
     graph = load_graph(task, out, seed, mode=mode) if resume and (out / "graph.json").exists() else []
     if graph and chains is not None and json.loads((out / "graph.json").read_text()).get("merge", True) != merge:
         raise RelayError(f"{out} was trained {'without' if merge else 'with'} merging; resume it the same way")
     if resume:
         log(f"resuming from {len(graph)} finished node(s) in {out}")
     out.mkdir(parents=True, exist_ok=True)
+    run = Training(task, out, seed, log, mode, curve, merge if chains is not None else None, graph)
+    if mode == "manual":
+        return learn_manual(run, max_nodes)
+    if chains is not None:
+        return learn_multi_relay_networks(run, chains, max_nodes)
+    return alg1(run, max_nodes)
 
-    def train_subtask(k):
-        st = task.subtasks[k]
-        log(f"MANUAL subtask {k}: mu_rho_{k} = {np.round(st.mu, 3).tolist()}, parent {st.parent}, "
-            f"env options {st.env_kwargs}")
-        train_node(task, graph, st.mu, st.sigma, st.parent, node_seed(seed, k), log, budget=st.steps,
-                   env_kwargs=st.env_kwargs, on_update=watch())
 
-    def save():
-        save_graph(task, graph, out, seed, mode=mode, merge=merge if chains is not None else None)
+def alg1(run: Training, max_nodes: int) -> list[Node]:
+    """Alg. 1 LearnRelayNetworks, from the nodes `run` already has (resume). With task.schedule.keep_best
+    (our addition, `best_graph_size`) it hands out the graph whose line-10 check was best, and
+    stops after task.schedule.graph_patience nodes in a row below it."""
+    task, graph, log = run.task, run.graph, run.log
+    if not graph:  # lines 2-8: PolicySearch from rho_0 under T_0, ComputeThreshold, add N_0 and its edge
+        train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, node_seed(run.seed, 0), log, on_update=run.watch())
+        run.finished(0)
+    while True:  # line 10
+        k = len(graph) - 1
+        rate = run.check(list(range(len(graph))), "graph")  # "while pi_k does not succeed from rho"
+        checks = [n.check for n in graph]
+        if task.schedule.keep_best and best_graph_size(checks) == len(graph):
+            run.save(run.out / "best")  # the best graph so far, as it is now (the next node refits V_k)
+        if rate >= task.schedule.success_target:
+            break
+        if len(graph) >= max_nodes:
+            log(f"stopping at the maximum of {max_nodes} nodes without reaching {100 * task.schedule.success_target:.0f}% success")
+            break
+        if task.schedule.keep_best and task.schedule.graph_patience and stalled(checks, task.schedule.graph_patience):
+            log(f"stopping: the last {task.schedule.graph_patience} node(s) each left the graph below its best check "
+                f"({100 * checks[best_graph_size(checks) - 1]:.0f}% with {best_graph_size(checks)} node(s))")
+            break
+        mu = run.next_rho(k)  # line 12: rho_{k+1} = N(Eq. 3's answer, sigma_node^2)
+        # lines 11, 13-17: T_{k+1}, PolicySearch on Eq. 4, ComputeThreshold, add N_{k+1} and its edge to N_k
+        train_node_tries(task, graph, mu, task.sigma_node, k, node_seed(run.seed, len(graph)), log,
+                         on_update_for=run.watch)
+        run.finished(0)
+    return handed_out_graph(run) if task.schedule.keep_best else graph
 
-    def finished(i):  # checkpoint every finished node, with its chain
-        graph[-1].chain = i
-        save()
-        return len(graph) - 1
 
-    keep_best = chains is None and mode == "auto" and task.keep_best  # see best_graph_size
-
-    roots = [(task.mu_rho0, task.sigma_rho0)] if chains is None else task.chain_roots[:chains]
-    for i, (mu0, sigma0) in enumerate(roots):  # Alg. 2 line 4 (Alg. 1: one chain from rho_0)
-        name = "graph" if chains is None else f"chain {i}"
-        chain = [j for j, n in enumerate(graph) if n.chain == i]
-        if not chain:  # Alg. 1 lines 2-8, Alg. 2 lines 5-10: the root from rho_0
-            if mode == "manual":
-                train_subtask(0)
-            else:
-                train_node(task, graph, mu0, sigma0, None, node_seed(seed, len(graph)), log,
-                           label=None if chains is None else f"chain {i} node {len(graph)}", on_update=watch())
-            chain.append(finished(i))
-        while graph[chain[-1]].edge_of is None:  # a merge ends the chain (Alg. 2 line 21)
-            k = chain[-1]
-            ev = evaluate(task, graph, seed + 100_000 + k, task.eval_episodes, among=chain)  # line 10
-            graph[k].check = float(ev.success.mean())
-            save()
-            log(f"{name} of {len(chain)} node(s): success from rho {100 * ev.success.mean():.0f}% "
-                f"(mean return {ev.returns.mean():.1f})")
-            checks = [graph[j].check for j in chain]
-            if keep_best and best_graph_size(checks) == len(chain):
-                # the best graph so far: keep it as it is now (training the next node refits V_k on its hand-overs)
-                save_graph(task, graph, out / "best", seed, mode=mode)
-            if ev.success.mean() >= task.success_target:
-                break
-            if len(chain) >= max_nodes:
-                log(f"stopping at {'the last subtask' if mode == 'manual' else f'the maximum of {max_nodes} nodes'} "
-                    f"without reaching {100 * task.success_target:.0f}% success")
-                break
-            if keep_best and task.graph_patience and stalled(checks, task.graph_patience):
-                log(f"stopping: the last {task.graph_patience} node(s) each left the graph below its best check "
-                    f"({100 * checks[best_graph_size(checks) - 1]:.0f}% with {best_graph_size(checks)} node(s))")
-                break
-            if mode == "manual":
-                train_subtask(len(graph))
-                chain.append(finished(i))
-                continue
-            # line 12 (Alg. 2 line 14): rho_{k+1} from Eq. 3, starting the search at mu_{rho_k}
-            node = graph[k]
-            mu, info = solve_eq3(task, node)
-            log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{len(graph)} = {np.round(mu, 3).tolist()}  V_{k} = {info['v']:.1f} "
-                f"(V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}"
-                + (f" (re-solved inside the zone's trust region, trust_z {task.trust_z:g})"
-                   if info["trust_resolved"] else ""))
-            label = None if chains is None else f"chain {i} node {len(graph)}"
-            near = nearest_node(task, graph, mu, task.sigma_node, i) if chains is not None else None
-            if near is not None:
-                log(f"Alg. 2: nearest earlier-chain node {near[0]}, D_KL(rho_{near[0]} || rho_{len(graph)}) = "
-                    f"{near[1]:.3f} (epsilon {task.merge_epsilon:g}" + ("" if merge else ", merging off") + ")")
-            if merge and near is not None and near[1] < task.merge_epsilon:
-                # Alg. 2 lines 16-21: train from N~'s rho, relaying to N_k: a second edge of N~
-                j = near[0]
-                train_node_tries(task, graph, graph[j].mu, graph[j].sigma, k, node_seed(seed, len(graph)), log,
-                                 label=f"chain {i} merge edge {j}->{k}", on_update_for=watch)
-                graph[-1].edge_of = j
-                log(f"Alg. 2: chain {i} merged into node {j} (node {j} now hands over to {graph[j].parent} or {k})")
-            else:  # lines 11, 13-17: train pi_{k+1} on Eq. 4 under T_{k+1}, threshold, add node and edge
-                train_node_tries(task, graph, mu, task.sigma_node, k, node_seed(seed, len(graph)), log, label=label,
-                                 on_update_for=watch)
-            chain.append(finished(i))
-    if keep_best and graph:
-        size = best_graph_size([n.check for n in graph])
-        if size < len(graph):
-            best = load_graph(task, out / "best", seed, mode=mode)
-            if len(best) != size:
-                raise RelayError(f"{out / 'best'} holds {len(best)} node(s), the checks in {out} say {size}")
-            log(f"Alg. 1 hands out its best graph: the first {size} of {len(graph)} nodes (success from rho "
-                f"{100 * graph[size - 1].check:.0f}% in its check, the whole graph {100 * graph[-1].check:.0f}%)")
-            return best
-    return graph
+def handed_out_graph(run: Training) -> list[Node]:
+    """The graph of the best line-10 check (best_graph_size), loaded from out/best if it is smaller."""
+    size = best_graph_size([n.check for n in run.graph])
+    if size == len(run.graph):
+        return run.graph
+    best = load_graph(run.task, run.out / "best", run.seed, mode=run.mode)
+    if len(best) != size:
+        raise RelayError(f"{run.out / 'best'} holds {len(best)} node(s), the checks in {run.out} say {size}")
+    run.log(f"Alg. 1 hands out its best graph: the first {size} of {len(run.graph)} nodes (success from rho "
+            f"{100 * run.graph[size - 1].check:.0f}% in its check, the whole graph {100 * run.graph[-1].check:.0f}%)")
+    return best
 
 
 def best_graph_size(checks: list) -> int:
-    """Our addition to Alg. 1 (Task.keep_best): how many nodes of the chain to hand out, from
+    """Our addition to Alg. 1 (Schedule.keep_best): how many nodes of the chain to hand out, from
     the line-10 checks (checks[k]: success from rho of nodes 0..k; None: not recorded): the
     graph that succeeded most often, the smallest of equals. Alg. 1 only ever adds nodes, and
     a weak deep node makes the graph worse than before it (execution starts at the highest
@@ -1346,22 +951,81 @@ def best_graph_size(checks: list) -> int:
 
 
 def stalled(checks: list, patience: int) -> bool:
-    """Our addition (Task.graph_patience): the last `patience` nodes each left the graph
+    """Our addition (Schedule.graph_patience): the last `patience` nodes each left the graph
     strictly below the best check before them (ties, e.g. 0 % after 0 %, are not worse: a
     stepping-stone node may not succeed from rho yet)."""
     c = [-1.0 if x is None else x for x in checks]
     return len(c) > patience and all(x < max(c) for x in c[-patience:])
 
 
+def learn_manual(run: Training, max_nodes: int) -> list[Node]:
+    """MANUAL (paper, Experiments; its humanoid): Alg. 1's loop, with node k's rho_k, parent,
+    env options and budget from task.subtasks[k] instead of Eq. 3."""
+    task, graph, log = run.task, run.graph, run.log
+    while True:
+        if graph:
+            if run.check(list(range(len(graph))), "graph") >= task.schedule.success_target:  # line 10
+                break
+            if len(graph) >= max_nodes:
+                log(f"stopping at the last subtask without reaching {100 * task.schedule.success_target:.0f}% success")
+                break
+        k = len(graph)
+        st = task.subtasks[k]
+        log(f"MANUAL subtask {k}: mu_rho_{k} = {np.round(st.mu, 3).tolist()}, parent {st.parent}, "
+            f"env options {st.env_kwargs}")
+        train_node(task, graph, st.mu, st.sigma, st.parent, node_seed(run.seed, k), log, budget=st.steps,
+                   env_kwargs=st.env_kwargs, on_update=run.watch())
+        run.finished(0)
+    return graph
+
+
 # ---------------------------------------------------------------------------------------
-# Alg. 2 LearnMultiRelayNetworks (Appendix A): when to merge, what the chains did, the picture
+# Alg. 2 LearnMultiRelayNetworks (Appendix A): chains, merged when D_KL < epsilon
 # ---------------------------------------------------------------------------------------
+def learn_multi_relay_networks(run: Training, chains: int, max_nodes: int) -> list[Node]:
+    """Alg. 2 LearnMultiRelayNetworks (Appendix A): `chains` chains, chain i grown by Alg. 1 from
+    its own root task.alg2.roots[i]; when Eq. 3 proposes a rho_{k+1} within D_KL < epsilon of
+    a node N~ of an earlier chain (and run.merge), a policy from rho_N~ that relays to N_k is
+    trained instead: a second edge of N~, which ends chain i."""
+    task, graph, log = run.task, run.graph, run.log
+    for i, (mu0, sigma0) in enumerate(task.alg2.roots[:chains]):  # line 4
+        chain = [j for j, n in enumerate(graph) if n.chain == i]
+        if not chain:  # lines 5-10: the chain's root from its rho_0
+            train_node(task, graph, mu0, sigma0, None, node_seed(run.seed, len(graph)), log,
+                       label=f"chain {i} node {len(graph)}", on_update=run.watch())
+            chain.append(run.finished(i))
+        while graph[chain[-1]].edge_of is None:  # a merge ends the chain (line 20's break)
+            k = chain[-1]
+            if run.check(chain, f"chain {i}") >= task.schedule.success_target:  # line 12
+                break
+            if len(chain) >= max_nodes:
+                log(f"stopping at the maximum of {max_nodes} nodes without reaching "
+                    f"{100 * task.schedule.success_target:.0f}% success")
+                break
+            mu = run.next_rho(k)  # line 14
+            near = nearest_node(task, graph, mu, task.sigma_node, i)  # line 16
+            if near is not None:
+                log(f"Alg. 2: nearest earlier-chain node {near[0]}, D_KL(rho_{near[0]} || rho_{len(graph)}) = "
+                    f"{near[1]:.3f} (epsilon {task.alg2.merge_epsilon:g}" + ("" if run.merge else ", merging off") + ")")
+            if run.merge and near is not None and near[1] < task.alg2.merge_epsilon:
+                j = near[0]  # lines 17-20: train from N~'s rho, relaying to N_k: a second edge of N~
+                train_node_tries(task, graph, graph[j].mu, graph[j].sigma, k, node_seed(run.seed, len(graph)), log,
+                                 label=f"chain {i} merge edge {j}->{k}", on_update_for=run.watch)
+                graph[-1].edge_of = j
+                log(f"Alg. 2: chain {i} merged into node {j} (node {j} now hands over to {graph[j].parent} or {k})")
+            else:  # lines 13, 15, 22-25: as Alg. 1's lines 11, 13-17
+                train_node_tries(task, graph, mu, task.sigma_node, k, node_seed(run.seed, len(graph)), log,
+                                 label=f"chain {i} node {len(graph)}", on_update_for=run.watch)
+            chain.append(run.finished(i))
+    return graph
+
+
 def kl_gaussians(task: Task, mu0: np.ndarray, sigma0: np.ndarray, mu1: np.ndarray, sigma1: np.ndarray) -> float:
     """D_KL(N(mu0, diag sigma0^2) || N(mu1, diag sigma1^2)), the mean difference with the
     task's angles wrapped:
         1/2 sum_i [ (sigma0_i / sigma1_i)^2 + (mu0_i - mu1_i)^2 / sigma1_i^2 - 1 - ln (sigma0_i / sigma1_i)^2 ].
     With equal covariances it is half the squared Mahalanobis distance of the means, so
-    task.merge_epsilon = 0.5 merges when the means are less than one standard deviation
+    task.alg2.merge_epsilon = 0.5 merges when the means are less than one standard deviation
     apart (measured along the line joining them): a policy trained from rho_N~ has then
     started from the bulk of rho_{k+1} already."""
     d = task.difference(np.asarray(mu0, float), np.asarray(mu1, float))
@@ -1400,7 +1064,7 @@ def chain_entries(graph: list[Node], i: int) -> list[int]:
 
 def chain_summary(task: Task, graph: list[Node], ev_seed: int, n: int | None = None) -> list[dict]:
     """Each chain's strategy of an Alg. 2 graph (`chain_entries`) executed from rho, starting
-    at the highest V among its entries: success, mean return, samples, task.direction's
+    at the highest V among its entries: success, mean return, samples, task.alg2.direction's
     counts. For a merged chain this is "the second chain after the junction" (paper, Sec. 5)."""
     rows = []
     for i in sorted({g.chain for g in graph}):
@@ -1413,50 +1077,238 @@ def chain_summary(task: Task, graph: list[Node], ev_seed: int, n: int | None = N
                      "success_rate": float(ev.success.mean()), "mean_return": float(ev.returns.mean()),
                      "started_at": {int(k): int(c) for k, c in zip(*np.unique([a[0] for a in ev.active],
                                                                                 return_counts=True))},
-                     "direction": None if task.direction is None else
-                     {str(d): int(c) for d, c in zip(*np.unique([task.direction(o) for o in ev.obs], return_counts=True))}})
+                     "direction": None if task.alg2.direction is None else
+                     {str(d): int(c) for d, c in zip(*np.unique([task.alg2.direction(o) for o in ev.obs], return_counts=True))}})
     return rows
 
 
-def plot_graph(task: Task, graph: list[Node], path: Path) -> bool:
-    """PNG of the graph Gamma: one column per chain, roots at the top (the dummy root N-bar
-    above them), each node labelled with its index, mu_rho and samples; each edge (node ->
-    parent) labelled with its V-bar; merge edges dashed. False if matplotlib is missing."""
-    plt = _pyplot()
-    if plt is None:
-        return False
-    level = [depth(graph, k) for k in range(len(graph))]
-    pos = {k: (3.0 * n.chain, -level[k]) for k, n in enumerate(graph) if n.edge_of is None}
-    chains = sorted({n.chain for n in graph})
-    fig, ax = plt.subplots(figsize=(3.2 * len(chains) + 1.5, 1.6 * (max(level) + 2)))
-    top = (1.5 * (len(chains) - 1), 1.0)
-    box = {"N-bar": ax.text(*top, "N-bar", ha="center", va="center",
-                            bbox={"boxstyle": "round", "fc": "w", "ec": "grey"})}
-    for k, (x, y) in pos.items():
-        n = graph[k]
-        colour = np.array(NODE_COLOURS[n.chain % len(NODE_COLOURS)]) / 255
-        mu = ",\n".join(", ".join(f"{v:.2f}" for v in n.mu[i:i + 6]) for i in range(0, len(n.mu), 6))  # 6 a line
-        box[k] = ax.text(x, y, f"node {k} (chain {n.chain})\nmu_rho [{mu}]\n{n.samples:,d} samples", fontsize=7,
-                         ha="center", va="center", bbox={"boxstyle": "round", "fc": "w", "ec": colour, "lw": 2})
-    for k, n in enumerate(graph):
-        a, b = n.edge_of if n.edge_of is not None else k, "N-bar" if n.parent is None else n.parent
-        src, dst = pos[a], top if n.parent is None else pos[n.parent]
-        colour = np.array(NODE_COLOURS[n.chain % len(NODE_COLOURS)]) / 255
-        ax.annotate("", xy=dst, xytext=src, arrowprops={"arrowstyle": "-|>", "color": colour, "lw": 1.5,
-                                                        "ls": "--" if n.edge_of is not None else "-",
-                                                        "patchA": box[a].get_bbox_patch(),
-                                                        "patchB": box[b].get_bbox_patch()})
-        mid = ((src[0] + dst[0]) / 2, (src[1] + dst[1]) / 2)
-        ax.text(*mid, f"edge {k}: V-bar {n.v_bar:.4g}" + (f"\n{n.samples:,d} samples" if n.edge_of is not None else ""),
-                fontsize=7, color=colour, ha="center", va="center", bbox={"fc": "w", "ec": "none", "alpha": 0.8})
-    ax.set_xlim(-1.6, 3.0 * (len(chains) - 1) + 1.6)
-    ax.set_ylim(-max(level) - 0.6, 1.5)
-    ax.axis("off")
-    ax.set_title(f"{task.name}: relay graph, {len(chains)} chain(s); dashed: merge edge")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return True
+# ---------------------------------------------------------------------------------------
+# Applying relay networks: batched rollouts, one env per episode, one torch call per node
+# ---------------------------------------------------------------------------------------
+@dataclass
+class Rollouts:
+    returns: np.ndarray  # (B,) undiscounted sum of env rewards
+    discounted: np.ndarray  # (B,) J of the rollout: sum gamma^t r_t (+ alpha gamma^tf g, Eq. 4)
+    failed: np.ndarray  # (B,) ended by a failure condition of T (or T_0 for the root)
+    handed: np.ndarray  # (B,) ended by a hand-over to the parent (single-node rollouts)
+    judge: Callable[[np.ndarray, bool], bool]  # task.success
+    lengths: np.ndarray  # (B,)
+    start_obs: np.ndarray  # (B, obs_dim)
+    obs: list  # per episode (T+1, obs_dim) observations
+    active: list  # per episode (T+1,) index of the node in control
+    rewards: list  # per episode (T,) rewards, relay bonus included
+    frames: list | None = None  # per episode [(step, rgb image)] when rendered
+    starts: np.ndarray | None = None  # (B, d) the start states
+
+    @functools.cached_property
+    def success(self) -> np.ndarray:
+        """(B,) task.success on each whole episode, judged when first asked for (a node's checks
+        may judge by Schedule.check_success instead)."""
+        return np.array([self.judge(o, bool(f)) for o, f in zip(self.obs, self.failed)], bool)
+
+
+def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, env_kwargs: dict,
+              first: Callable, rule: Callable, ends_fail: bool = False, frame_every: int = 0) -> Rollouts:
+    """Roll out deterministic policies from `starts` (B, d) in task.make_env(**env_kwargs), one
+    env per episode stepped in lockstep, one torch call per node. `first(obs)` gives the node in
+    control at the start (B,); after every step `rule(obs, active)` gives (the node in control
+    next, which episodes end here by the rule, the relay bonus they are paid). An end by the
+    rule is a failure if `ends_fail` (the root's T_0), else a hand-over; a failure of T pays
+    no bonus. frame_every > 0: also keep an rgb_array frame every that many steps."""
+    B = len(starts)
+    if frame_every:
+        env_kwargs = {**env_kwargs, "render_mode": "rgb_array"}
+    env_list = [task.make_env(**env_kwargs) for _ in range(B)]
+    obs = np.stack([task.reset_to(e, s, seed + i) for i, (e, s) in enumerate(zip(env_list, starts))]).astype(np.float32)
+    gen = torch.Generator().manual_seed(seed)
+    gamma = task.ppo.gamma
+    active = first(obs)
+    alive = np.ones(B, bool)
+    ret, disc, failed, handed = np.zeros(B), np.zeros(B), np.zeros(B, bool), np.zeros(B, bool)
+    obs_hist, act_hist, rew_hist = [[o.copy()] for o in obs], [[a] for a in active], [[] for _ in range(B)]
+    frames = [[(0, e.render())] for e in env_list] if frame_every else None
+    t = 0
+    while alive.any():
+        stepped = alive.copy()
+        actions = np.zeros((B, env_list[0].action_space.shape[0]), np.float32)
+        for k in np.unique(active[stepped]):
+            idx = np.flatnonzero(stepped & (active == k))
+            actions[idx] = graph[k].agent.act(obs[idx], True, gen)
+        env_end = np.zeros(B, bool)
+        for i in np.flatnonzero(stepped):
+            a = np.clip(actions[i], env_list[i].action_space.low, env_list[i].action_space.high)
+            obs[i], r, term, trunc, _ = env_list[i].step(a)
+            ret[i], disc[i] = ret[i] + r, disc[i] + gamma ** t * r
+            rew_hist[i].append(r)
+            failed[i] |= term
+            env_end[i] = term or trunc
+        active, ended, bonus = rule(obs, active)
+        ended &= stepped & ~failed  # a failure pays no relay bonus
+        for i in np.flatnonzero(ended):
+            disc[i] += gamma ** t * bonus[i]  # Eq. 4: alpha gamma^t_f V_parent(s_tf)
+            rew_hist[i][-1] += bonus[i]
+        if ends_fail:
+            failed |= ended  # T_0's extra condition is a failure ...
+        else:
+            handed |= ended  # ... a hand-over is not
+        env_end |= ended
+        for i in np.flatnonzero(stepped):
+            obs_hist[i].append(obs[i].copy())
+            act_hist[i].append(active[i])
+            if frame_every and ((t + 1) % frame_every == 0 or env_end[i]):
+                frames[i].append((t + 1, env_list[i].render()))
+        alive = stepped & ~env_end
+        t += 1
+    for e in env_list:
+        e.close()
+    obs_arr = [np.array(h) for h in obs_hist]
+    return Rollouts(ret, disc, failed, handed, task.success, np.array([len(r) for r in rew_hist]),
+                    np.array([h[0] for h in obs_arr]), obs_arr, [np.array(a) for a in act_hist],
+                    [np.array(r) for r in rew_hist], frames, np.asarray(starts))
+
+
+def rollout_node(task: Task, graph: list[Node], k: int, starts: np.ndarray, seed: int) -> Rollouts:
+    """Node k alone under its own T_k (Alg. 1 line 11), in its own physics, as PPO trains it:
+    a hand-over into the parent's zone ends the rollout with the Eq. 4 bonus, the root's T_0
+    ends it as a failure. What Alg. 3 and the value regressions roll out."""
+    hook = relay_hook(task, graph, k)
+
+    def rule(obs, active):
+        return (active, *hook(obs))
+    return _rollouts(task, graph, starts, seed, graph[k].env_kwargs, lambda obs: np.full(len(obs), k), rule,
+                     ends_fail=_uses_t0(graph[k]))
+
+
+def execute(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_node: int | None = None,
+            env_kwargs: dict | None = None, among: list[int] | None = None, frame_every: int = 0) -> Rollouts:
+    """Applying relay networks: run the graph from each start (deterministic policies) until
+    T ends the episode. It begins at `start_node` or, if None, where `start_nodes` says (the
+    highest V); after every step `_switch` applies task.switching (hand over to the parent
+    whenever V_parent > V-bar_parent, repeatedly, in the same step). In the original task's
+    env, or in task.make_env(**env_kwargs). `among`: the graph entries it may use (one chain
+    of Alg. 2's graph, see `chain_entries`; default all); a merged node (Alg. 2) picks one of
+    its edges among them by task.alg2.edge_choice. frame_every > 0: keep rgb frames (a video)."""
+    rng = np.random.default_rng(seed)  # Alg. 2's random edge choice
+    allowed = np.ones(len(graph), bool)
+    if among is not None:
+        allowed[:] = False
+        allowed[list(among)] = True
+
+    def first(obs):
+        if start_node is None:
+            active = _choose_edge(task, graph, start_nodes(task, graph, obs, allowed), obs, np.ones(len(obs), bool),
+                                  rng, allowed)
+        else:
+            active = np.full(len(obs), start_node)
+        return _switch(task, graph, active, obs, rng, allowed)
+
+    def rule(obs, active):
+        return _switch(task, graph, active, obs, rng, allowed), np.zeros(len(obs), bool), np.zeros(len(obs))
+    return _rollouts(task, graph, starts, seed, env_kwargs or {}, first, rule, frame_every=frame_every)
+
+
+def evaluate(task: Task, graph: list[Node], seed: int, n: int | None = None,
+             among: list[int] | None = None) -> Rollouts:
+    """The graph (or the chain `among`) from the ORIGINAL rho on `n` seeded starts (default
+    task.schedule.eval_episodes)."""
+    rng = np.random.default_rng(seed)
+    starts = task.sample_states(task.mu_rho, task.sigma_rho, n or task.schedule.eval_episodes, rng)
+    return execute(task, graph, starts, seed, among=among)
+
+
+def start_nodes(task: Task, graph: list[Node], obs: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    """Execution's first node for each observation (B, obs_dim), among the `allowed` entries.
+
+    task.alg2.start_rule "value" (the paper, "Applying Relay Networks"): the node whose V(s) is
+    highest. "zone" (our addition, for Alg. 2's graphs): of the nodes whose good zone holds
+    s, the one fewest hand-overs from its root, the highest V among equals; the highest V
+    where no zone holds s. Each level's V carries alpha times its parent's, so the values of
+    chains of different depth are not comparable (on the hopper with two chains the deep,
+    failing chain always had the highest V). Within one chain the two rules differ only where
+    an ancestor's zone holds s but the zone in between does not.
+    """
+    if task.alg2.start_rule not in ("value", "zone"):
+        raise RelayError(f"task.alg2.start_rule must be 'value' or 'zone', got {task.alg2.start_rule!r}")
+    first = np.flatnonzero(allowed)
+    if task.alg2.start_rule == "value":
+        return first[np.argmax(np.stack([value(graph[k], obs) for k in first]), axis=0)]
+    zone, v = (np.stack(z) for z in zip(*(in_zone(task, graph[k], obs) for k in first)))  # (K, B)
+    rank = np.where(zone, np.array([depth(graph, k) for k in first])[:, None], len(graph))  # outside: last
+    return first[np.argmax(np.where(rank == rank.min(0), v, -np.inf), axis=0)]
+
+
+def edges_of(graph: list[Node]) -> dict[int, list[int]]:
+    """Alg. 2's merged nodes: node j -> the graph entries that are its edges, [j, e, ...] (an
+    entry e with e.edge_of == j starts from j's rho and relays to another chain)."""
+    out = {}
+    for e, n in enumerate(graph):
+        if n.edge_of is not None:
+            out.setdefault(n.edge_of, [n.edge_of]).append(e)
+    return out
+
+
+def _choose_edge(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray, entered: np.ndarray,
+                 rng: np.random.Generator, allowed: np.ndarray | None = None) -> np.ndarray:
+    """Where control has just `entered` (B,) a merged node, pick which of its edges (which
+    parent's strategy) to follow: the one whose V(s) is highest, or one at random (Alg. 2,
+    task.alg2.edge_choice), among the `allowed` entries (K,) bool. Elsewhere `active` is unchanged."""
+    if task.alg2.edge_choice not in ("value", "random"):
+        raise RelayError(f"task.alg2.edge_choice must be 'value' or 'random', got {task.alg2.edge_choice!r}")
+    active = active.copy()
+    for j, entries in edges_of(graph).items():
+        idx = np.flatnonzero(entered & np.isin(active, entries))
+        entries = [e for e in entries if allowed is None or allowed[e]]
+        if not len(idx) or not entries:
+            continue
+        if task.alg2.edge_choice == "value":
+            active[idx] = np.asarray(entries)[np.argmax(np.stack([value(graph[e], obs[idx]) for e in entries]), 0)]
+        else:
+            active[idx] = rng.choice(entries, size=len(idx))
+    return active
+
+
+def _hand_over(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray,
+               rng: np.random.Generator | None = None, allowed: np.ndarray | None = None) -> np.ndarray:
+    """Move control to the parent while the state is in the parent's zone, V_parent(s) >
+    V-bar_parent (execution rule); a merged parent then picks its edge (Alg. 2)."""
+    active = active.copy()
+    for _ in range(len(graph)):
+        parents = np.array([-1 if graph[k].parent is None else graph[k].parent for k in active])
+        moved = np.zeros(len(active), bool)
+        for p in np.unique(parents[parents >= 0]):
+            idx = np.flatnonzero(parents == p)
+            good = in_zone(task, graph[p], obs[idx])[0]
+            active[idx[good]] = p
+            moved[idx[good]] = True
+        if not moved.any():
+            break
+        active = _choose_edge(task, graph, active, obs, moved, rng or np.random.default_rng(0), allowed)
+    return active
+
+
+def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray,
+            rng: np.random.Generator | None = None, allowed: np.ndarray | None = None) -> np.ndarray:
+    """The execution rule of task.switching.
+
+    "parent": hand over to the parent while V_parent(s) > V-bar_parent.
+    "any" (the paper's non-parent switching, used for its humanoid): in addition, when the
+    active node's own V(s) <= V-bar (its state left its good zone, which also happens to a
+    root, which has no parent to hand over to), switch to the node whose V(s) is highest,
+    then apply the parent rule again.
+    "max" (the NR baseline's rule): the node whose V(s) is highest, at every step.
+    """
+    if task.switching not in ("parent", "any", "max"):
+        raise RelayError(f"task.switching must be 'parent', 'any' or 'max', got {task.switching!r}")
+    active = _hand_over(task, graph, active, obs, rng, allowed)
+    if task.switching == "any" and len(graph) > 1:
+        zone, v = zip(*(in_zone(task, n, obs) for n in graph))
+        zone, v = np.stack(zone), np.stack(v)  # (K, B)
+        left = ~zone[active, np.arange(len(obs))]
+        active[left] = np.argmax(v[:, left], axis=0)
+        active = _hand_over(task, graph, active, obs, rng, allowed)
+    elif task.switching == "max":  # NR's execution: the policy of the highest V, every step
+        active = np.argmax(np.stack([value(n, obs) for n in graph]), axis=0)
+    return active
 
 
 # ---------------------------------------------------------------------------------------
@@ -1542,7 +1394,7 @@ def _alg3_of(m: dict | None) -> dict | None:
 
 def handed_out(task: Task, out: Path) -> tuple[list[Node], list[Node]]:
     """(the graph Alg. 1 handed out, all nodes it trained) of a run folder: out/best when
-    Alg. 1 kept a smaller graph than it trained (Task.keep_best), else the whole graph."""
+    Alg. 1 kept a smaller graph than it trained (Schedule.keep_best), else the whole graph."""
     trained = load_graph(task, out)
     best = Path(out) / "best"
     if (best / "graph.json").exists() and len(trained) > best_graph_size([n.check for n in trained]):
@@ -1551,508 +1403,18 @@ def handed_out(task: Task, out: Path) -> tuple[list[Node], list[Node]]:
 
 
 # ---------------------------------------------------------------------------------------
-# Baselines (paper, Experiments): ONE, NR, CL, and testing curves to compare them with
-# ---------------------------------------------------------------------------------------
-class TestingCurve:
-    """A testing curve (paper Fig. 4): every `every` training samples, the current controller
-    from a fixed set of seeded starts from the ORIGINAL rho: mean return and success rate.
-    `exec_task`: the task whose execution rule runs the controller (NR's is "max")."""
-
-    def __init__(self, task: Task, every: int, episodes: int, seed: int, exec_task: Task | None = None):
-        self.exec_task, self.every, self.seed = exec_task or task, every, seed
-        self.starts = task.sample_states(task.mu_rho, task.sigma_rho, episodes, np.random.default_rng(seed))
-        self.rows: list[dict] = []
-        self.next = every
-
-    def watch(self, graph: list[Node], offset: int) -> Callable[[int], None]:
-        """train_node's on_update while `graph` (the node in training included) is the
-        controller and `offset` samples were spent before this node."""
-        def on_update(samples: int):
-            total = offset + samples
-            if total >= self.next:
-                ro = execute(self.exec_task, graph, self.starts, self.seed)
-                self.rows.append({"samples": total, "mean_return": float(ro.returns.mean()),
-                                  "success_rate": float(ro.success.mean())})
-                while self.next <= total:
-                    self.next += self.every
-        return on_update
-
-
-def train_one(task: Task, samples: int, seed: int, log=print, hidden: tuple | None = None,
-              curve: TestingCurve | None = None) -> list[Node]:
-    """ONE: one PPO policy trained on the original task from rho (no T_0, no relay) with
-    `samples` samples and hidden sizes `hidden`, as a one-node graph so `evaluate` runs it."""
-    graph: list[Node] = []
-    train_node(task, graph, task.mu_rho, task.sigma_rho, None, node_seed(seed, 99), log, budget=samples,
-               label="ONE", uses_t0=False, early_stop=False, hidden=hidden,
-               on_update=None if curve is None else curve.watch(graph, 0))
-    return graph
-
-
-def one_hidden(task: Task, graph: list[Node], fraction: float = 1.0) -> tuple:
-    """ONE's hidden sizes: as many hidden neurons as all the graph's policies together
-    (each layer K times as wide for K nodes of task.ppo.hidden), times `fraction`."""
-    return tuple(max(1, round(h * len(graph) * fraction)) for h in task.ppo.hidden)
-
-
-def train_nr(task: Task, auto: list[Node], seed: int, log=print, curve: TestingCurve | None = None) -> list[Node]:
-    """NR: the rho_k and per-node sample budgets of every node AUTO trained (`auto`: also the
-    nodes Alg. 1 did not hand out, so NR spends as many samples as AUTO), but no relay bonus
-    and no hand-over termination: every policy tries the original task on its own (the root
-    keeps T_0, as in AUTO). No edges; executed with the "max" rule (the highest V at every step)."""
-    graph: list[Node] = []
-    for k, node in enumerate(auto):
-        offset = sum(n.samples for n in graph)
-        train_node(task, graph, node.mu, node.sigma, None, node_seed(seed, k), log, budget=node.samples,
-                   label=f"NR {k}", uses_t0=k == 0, early_stop=False,
-                   on_update=None if curve is None else curve.watch(graph, offset))
-    return graph
-
-
-def train_cl(task: Task, auto: list[Node], seed: int, log=print, curve: TestingCurve | None = None) -> list[Node]:
-    """CL: one policy trained on AUTO's rho_0, ..., rho_K in order (`auto`: every node AUTO
-    trained, so CL spends as many samples as AUTO), each stage warm-started from the previous
-    one with that node's sample budget (stage 0 under T_0, as AUTO's root)."""
-    agent, offset, stage = None, 0, []
-    for k, node in enumerate(auto):
-        stage = []
-        train_node(task, stage, node.mu, node.sigma, None, node_seed(seed, 50 + k), log, budget=node.samples,
-                   label=f"CL {k}", uses_t0=k == 0, early_stop=False, agent=agent,
-                   on_update=None if curve is None else curve.watch(stage, offset))
-        agent, offset = stage[0].agent, offset + stage[0].samples
-    stage[0].samples, stage[0].t0 = offset, False  # the final policy runs on the original task
-    return stage
-
-
-def _pyplot():
-    """matplotlib.pyplot on the file-only Agg backend, or None without the plot extra."""
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return None
-    return plt
-
-
-def _start_afresh(folder: Path) -> None:
-    """An interrupted run left a graph in `folder` without its result: remove it, so the run
-    starts again (its testing curve lived only in memory)."""
-    if (folder / "graph.json").exists():
-        for f in folder.iterdir():
-            f.unlink()
-
-
-METHODS = ("AUTO", "MANUAL", "ONE", "NR", "CL")
-
-
-def compare(task: Task, out: Path, seeds: list[int], every: int, episodes: int, log=print,
-            methods: tuple = METHODS, write: bool = True) -> dict | list:
-    """Train every method for every seed, recording testing curves; write curves.csv,
-    curves.png and summary.json to `out` (if `write`; else return the per-run results). A
-    method finished earlier (its result.json in out/seedS/METHOD) is loaded, not retrained,
-    so an interrupted comparison continues."""
-    results = []
-    for seed in seeds:
-        auto, auto_trained = None, []  # AUTO's handed-out graph; every node it trained (the samples it spent)
-        for method in methods:
-            folder = out / f"seed{seed}" / method.lower()
-            rfile = folder / "result.json"
-            if rfile.exists():
-                results.append(json.loads(rfile.read_text()))
-                if method == "AUTO":
-                    auto, auto_trained = handed_out(task, folder)
-                continue
-            if method in ("ONE", "NR", "CL") and auto is None:
-                raise RelayError(f"{method} needs AUTO's graph for seed {seed}: include AUTO in the methods")
-            log(f"=== {method}, seed {seed}")
-            exec_task = task if method != "NR" else _with(task, switching="max")
-            train_task = _with(task, confusion_episodes=task.confusion_episodes or 100) if method == "AUTO" else task
-            curve = TestingCurve(task, every, episodes, seed + 500, exec_task)
-            t0 = time.perf_counter()
-            if method in ("AUTO", "MANUAL"):
-                _start_afresh(folder)
-                learn_relay_networks(train_task, folder, seed, log=log, mode=method.lower(), curve=curve)
-                graph, trained = handed_out(task, folder)  # what Alg. 1 handed out; samples: every trained node
-                if method == "AUTO":
-                    auto, auto_trained = graph, trained
-            else:
-                if method == "ONE":
-                    graph = train_one(task, sum(n.samples for n in auto_trained), seed, log, one_hidden(task, auto),
-                                      curve)
-                elif method == "NR":
-                    graph = train_nr(task, auto_trained, seed, log, curve)
-                else:
-                    graph = train_cl(task, auto_trained, seed, log, curve)
-                trained = graph
-                save_graph(task, graph, folder, seed)
-            samples = int(sum(n.samples for n in trained))
-            ev = execute(exec_task, graph, curve.starts, curve.seed)  # the curve's last point: the final controller
-            if curve.rows and curve.rows[-1]["samples"] == samples:
-                curve.rows.pop()
-            curve.rows.append({"samples": samples, "mean_return": float(ev.returns.mean()),
-                               "success_rate": float(ev.success.mean())})
-            r = {"method": method, "seed": seed, "nodes": len(graph), "samples": curve.rows[-1]["samples"],
-                 "hidden": list(graph[0].agent.hidden), "seconds": round(time.perf_counter() - t0, 1),
-                 "final_success": curve.rows[-1]["success_rate"], "final_return": curve.rows[-1]["mean_return"],
-                 "curve": curve.rows}
-            rfile.write_text(json.dumps(r, indent=1))
-            results.append(r)
-            log(f"=== {method}, seed {seed}: success {100 * r['final_success']:.0f}%, return "
-                f"{r['final_return']:.1f}, {r['samples']:,d} samples, {r['seconds']:.0f} s")
-    return write_comparison(results, out, every, log) if write else results
-
-
-def _with(task: Task, **changes) -> Task:
-    t = copy.copy(task)
-    for k, v in changes.items():
-        setattr(t, k, v)
-    return t
-
-
-def write_comparison(results: list[dict], out: Path, every: int, log=print) -> dict:
-    """curves.csv (one row per curve point), summary.json and the printed table, curves.png."""
-    out.mkdir(parents=True, exist_ok=True)
-    lines = ["method,seed,samples,mean_return,success_rate"]
-    for r in results:
-        lines += [f"{r['method']},{r['seed']},{p['samples']},{p['mean_return']:.3f},{p['success_rate']:.4f}"
-                  for p in r["curve"]]
-    (out / "curves.csv").write_text("\n".join(lines) + "\n")
-    table = {}
-    for m in dict.fromkeys(r["method"] for r in results):
-        rs = [r for r in results if r["method"] == m]
-        table[m] = {k: [r[k] for r in rs] for k in ("seed", "nodes", "samples", "hidden", "seconds", "final_success",
-                                                    "final_return")}
-    (out / "summary.json").write_text(json.dumps(table, indent=1))
-    log(f"\n{'method':<7} {'seeds':>5} {'nodes':>7} {'samples':>9} {'success from rho (per seed)':<30} "
-        f"{'mean return (per seed)':<30}")
-    for m, t in table.items():
-        log(f"{m:<7} {len(t['seed']):>5} {np.mean(t['nodes']):>7.1f} {np.mean(t['samples']):>9,.0f} "
-            f"{' '.join(f'{100 * s:.0f}%' for s in t['final_success']):<30} "
-            f"{' '.join(f'{x:.0f}' for x in t['final_return']):<30}")
-    if plot_curves(results, out / "curves.png", every):
-        log(f"testing curves: {out / 'curves.png'}")
-    return table
-
-
-def plot_curves(results: list[dict], path: Path, every: int) -> bool:
-    """Mean (line) and min-max over seeds (band) of each method's testing curve, on a common
-    grid of `every` samples (each seed interpolated within its own range). False without matplotlib."""
-    plt = _pyplot()
-    if plt is None:
-        return False
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for i, m in enumerate(dict.fromkeys(r["method"] for r in results)):
-        rs = [r for r in results if r["method"] == m]
-        top = max(p["samples"] for r in rs for p in r["curve"])
-        grid = np.arange(every, top + every, every)
-        for ax, key in zip(axes, ("mean_return", "success_rate")):
-            ys = []
-            for r in rs:
-                x, y = [p["samples"] for p in r["curve"]], [p[key] for p in r["curve"]]
-                ys.append(np.where((grid >= x[0]) & (grid <= x[-1]), np.interp(grid, x, y), np.nan))
-            ys = np.array(ys)
-            with warnings.catch_warnings():  # all-NaN columns (beyond every seed's range) stay NaN
-                warnings.simplefilter("ignore", RuntimeWarning)
-                mean, lo, hi = np.nanmean(ys, 0), np.nanmin(ys, 0), np.nanmax(ys, 0)
-            colour = np.array(NODE_COLOURS[i % len(NODE_COLOURS)]) / 255
-            ax.plot(grid, mean, color=colour, label=f"{m} ({len(rs)} seeds)")
-            ax.fill_between(grid, lo, hi, color=colour, alpha=0.2)
-    axes[0].set_ylabel("mean return from rho")
-    axes[1].set_ylabel("success rate from rho")
-    for ax in axes:
-        ax.set_xlabel("training samples")
-        ax.ticklabel_format(axis="x", style="sci", scilimits=(3, 3))
-    axes[1].legend(fontsize=8)
-    fig.suptitle("testing curves: the controller so far on the original task (line: mean; band: min-max over seeds)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return True
-
-
-def alpha_sweep(task: Task, out: Path, seeds: list[int], alphas: list[float], every: int, episodes: int,
-                log=print, compare_out: Path | None = None) -> list[dict]:
-    """Final testing return and success of AUTO for each alpha of Eq. 4 (alpha = 0: no bonus,
-    but still the hand-over termination). alpha.csv, alpha.png. The task's own alpha is the
-    comparison's AUTO run (same seed, same training), reused from `compare_out` if there."""
-    rows = []
-    for a in alphas:
-        for seed in seeds:
-            folder = out / f"alpha{a:g}" / f"seed{seed}"
-            rfile = folder / "result.json"
-            same = compare_out / f"seed{seed}" / "auto" / "result.json" if compare_out else None
-            if a == task.alpha and same is not None and same.exists() and not rfile.exists():
-                r = json.loads(same.read_text())
-                folder.mkdir(parents=True, exist_ok=True)
-                rfile.write_text(json.dumps({"alpha": a, "seed": seed, "nodes": r["nodes"], "samples": r["samples"],
-                                             "final_return": r["final_return"], "final_success": r["final_success"],
-                                             "curve": r["curve"], "from": str(same)}, indent=1))
-            if not rfile.exists():
-                log(f"=== alpha {a:g}, seed {seed}")
-                _start_afresh(folder)
-                curve = TestingCurve(task, every, episodes, seed + 500)
-                root = compare_out / f"seed{seed}" / "auto" if compare_out else None
-                resume = root is not None and (root / "graph.json").exists()
-                if resume:  # alpha does not touch the root (it has no bonus): start from the comparison's
-                    folder.mkdir(parents=True, exist_ok=True)
-                    meta = json.loads((root / "graph.json").read_text())
-                    meta["nodes"] = meta["nodes"][:1]
-                    shutil.copy(root / "node_0.pt", folder / "node_0.pt")
-                    (folder / "graph.json").write_text(json.dumps(meta))
-                    curve.rows = [r for r in json.loads((root / "result.json").read_text())["curve"]
-                                  if r["samples"] <= meta["nodes"][0]["samples"]]
-                    curve.next = (curve.rows[-1]["samples"] // every + 1) * every if curve.rows else every
-                learn_relay_networks(_with(task, alpha=a), folder, seed, log=log, curve=curve, resume=resume)
-                graph, trained = handed_out(task, folder)  # samples count every trained node
-                ev = execute(task, graph, curve.starts, curve.seed)
-                rfile.write_text(json.dumps({"alpha": a, "seed": seed, "nodes": len(graph),
-                                             "samples": int(sum(n.samples for n in trained)),
-                                             "final_return": float(ev.returns.mean()),
-                                             "final_success": float(ev.success.mean()), "curve": curve.rows}, indent=1))
-            rows.append(json.loads(rfile.read_text()))
-    _write_sweep(rows, out / "alpha.csv", out / "alpha.png", "alpha", "alpha of Eq. 4", log)
-    return rows
-
-
-def size_sweep(task: Task, out: Path, seeds: list[int], fractions: list[float], every: int, episodes: int,
-               compare_out: Path, log=print) -> list[dict]:
-    """ONE with fractions of the summed hidden neurons of AUTO's graph (AUTO from the
-    comparison's folder, trained there if missing), same samples. size.csv, size.png."""
-    rows = []
-    for seed in seeds:
-        compare(task, compare_out, [seed], every, episodes, log, methods=("AUTO",), write=False)
-        auto, trained = handed_out(task, compare_out / f"seed{seed}" / "auto")
-        for f in fractions:
-            folder = out / f"size{f:g}" / f"seed{seed}"
-            rfile = folder / "result.json"
-            if not rfile.exists():
-                hidden = one_hidden(task, auto, f)
-                log(f"=== ONE with hidden {hidden} ({100 * f:.0f}% of AUTO's neurons), seed {seed}")
-                curve = TestingCurve(task, every, episodes, seed + 500)
-                graph = train_one(task, sum(n.samples for n in trained), seed, log, hidden, curve)
-                save_graph(task, graph, folder, seed)
-                ev = execute(task, graph, curve.starts, curve.seed)
-                rfile.write_text(json.dumps({"fraction": f, "hidden": list(hidden), "seed": seed,
-                                             "samples": graph[0].samples, "final_return": float(ev.returns.mean()),
-                                             "final_success": float(ev.success.mean()), "curve": curve.rows}, indent=1))
-            rows.append(json.loads(rfile.read_text()))
-    _write_sweep(rows, out / "size.csv", out / "size.png", "fraction", "ONE's hidden neurons / AUTO's", log)
-    return rows
-
-
-def _write_sweep(rows: list[dict], csv: Path, png: Path, key: str, label: str, log=print) -> None:
-    cols = [key, "seed", "samples", "final_return", "final_success"]
-    csv.write_text("\n".join([",".join(cols)] + [",".join(str(r[c]) for c in cols) for r in rows]) + "\n")
-    log(f"\n{key:>9} {'seed':>4} {'samples':>9} {'final return':>12} {'success':>8}")
-    for r in rows:
-        log(f"{r[key]:>9g} {r['seed']:>4} {r['samples']:>9,d} {r['final_return']:>12.1f} {100 * r['final_success']:>7.0f}%")
-    plt = _pyplot()
-    if plt is None:
-        return
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-    xs = sorted({r[key] for r in rows})
-    for ax, metric in zip(axes, ("final_return", "final_success")):
-        for r in rows:
-            ax.plot(xs.index(r[key]), r[metric], "o", color="grey", alpha=0.6)
-        ax.plot(range(len(xs)), [np.mean([r[metric] for r in rows if r[key] == x]) for x in xs], "-", color="C0",
-                label="mean over seeds")
-        ax.set_xticks(range(len(xs)), [f"{x:g}" for x in xs])
-        ax.set_xlabel(label)
-        ax.set_ylabel(metric.replace("_", " ") + " from rho")
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(png, dpi=90)
-    plt.close(fig)
-    log(f"{csv} and {png} written")
-
-
-def confusion_report(task: Task, compare_out: Path, seeds: list[int], every: int, episodes: int,
-                     out: Path, log=print) -> list[dict]:
-    """Fig. 3c/d from the comparison's AUTO graphs (trained there if missing): per node, the
-    confusion matrix of "V > V-bar" vs "not failed" before and after the value regression.
-    confusion.csv, confusion.png (seed 0's nodes)."""
-    rows = []
-    for seed in seeds:
-        compare(task, compare_out, [seed], every, episodes, log, methods=("AUTO",), write=False)
-        for k, n in enumerate(load_graph(task, compare_out / f"seed{seed}" / "auto", seed)):
-            for when in ("before", "after"):
-                c = n.confusion[when]
-                (tp, fp), (fn, tn) = c["matrix"]
-                rows.append({"seed": seed, "node": k, "when": when, "v_bar": c["v_bar"], "pred_good_ok": tp,
-                             "pred_good_failed": fp, "pred_bad_ok": fn, "pred_bad_failed": tn,
-                             "accuracy": c["accuracy"]})
-    out.mkdir(parents=True, exist_ok=True)
-    cols = list(rows[0])
-    (out / "confusion.csv").write_text("\n".join([",".join(cols)] + [",".join(str(r[c]) for c in cols)
-                                                                     for r in rows]) + "\n")
-    log(f"\n{'seed':>4} {'node':>4} {'V':>6} {'pred good: ok/failed':>21} {'pred bad: ok/failed':>20} {'accuracy':>9}")
-    for r in rows:
-        log(f"{r['seed']:>4} {r['node']:>4} {r['when']:>6} {r['pred_good_ok']:>11}/{r['pred_good_failed']:<9} "
-            f"{r['pred_bad_ok']:>10}/{r['pred_bad_failed']:<9} {100 * r['accuracy']:>8.0f}%")
-    plt = _pyplot()
-    if plt is None:
-        return rows
-    first = [r for r in rows if r["seed"] == seeds[0]]
-    nodes = sorted({r["node"] for r in first})
-    fig, axes = plt.subplots(2, len(nodes), figsize=(2.6 * len(nodes) + 1, 5), squeeze=False)
-    for j, k in enumerate(nodes):
-        for i, when in enumerate(("before", "after")):
-            r = next(r for r in first if r["node"] == k and r["when"] == when)
-            m = np.array([[r["pred_good_ok"], r["pred_good_failed"]], [r["pred_bad_ok"], r["pred_bad_failed"]]])
-            ax = axes[i, j]
-            ax.imshow(m, cmap="Blues", vmin=0, vmax=max(1, m.sum()))
-            for (a, b), n in np.ndenumerate(m):
-                ax.text(b, a, str(n), ha="center", va="center")
-            ax.set_xticks([0, 1], ["not failed", "failed"])
-            ax.set_yticks([0, 1], ["V > V-bar", "V <= V-bar"])
-            ax.set_title(f"node {k}, {when} regression\naccuracy {100 * r['accuracy']:.0f}%", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(out / "confusion.png", dpi=90)
-    plt.close(fig)
-    log(f"{out / 'confusion.csv'} and {out / 'confusion.png'} written")
-    return rows
-
-
-def _list_of(kind):
-    def parse(text):
-        try:
-            return [kind(x) for x in text.split(",") if x]
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}") from None
-    return parse
-
-
-def analysis_main(argv: list[str]) -> int:
-    """python relay.py {compare,alpha,size,confusion} TASK [options]: the paper's comparisons."""
-    p = _Parser(prog=f"relay.py {argv[0]}", description=analysis_main.__doc__)
-    p.add_argument("task", help=f"{', '.join(sorted(TASKS))}, or FILE.py[:NAME] (your own Task)")
-    p.add_argument("--seeds", type=_count("--seeds"), default=3, help="number of seeds (default 3)")
-    p.add_argument("--first-seed", type=_count("--seed"), default=0, help="seeds are FIRST .. FIRST+N-1")
-    p.add_argument("--every", type=_count("--every"), help="samples between testing-curve points "
-                   "(default 10 PPO updates)")
-    p.add_argument("--episodes", type=_count("--episodes"), default=20, help="starts per testing-curve point")
-    p.add_argument("--out", type=Path, help=f"output folder (default runs/{argv[0]}-TASK)")
-    if argv[0] == "compare":
-        p.add_argument("--methods", type=_list_of(str), default=list(METHODS), help="comma-separated subset of "
-                       + ",".join(METHODS))
-    if argv[0] == "alpha":
-        p.add_argument("--alphas", type=_list_of(float), default=[0, 1, 10, 30, 100])
-    if argv[0] == "size":
-        p.add_argument("--fractions", type=_list_of(float), default=[0.5, 1.0, 1.5])
-    args = p.parse_args(argv[1:])
-    torch.set_num_threads(1)
-    try:
-        task = get_task(args.task)
-    except RelayError as e:
-        return _error(e)
-    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
-    every = args.every or 10 * task.ppo.n_envs * task.ppo.n_steps
-    out = args.out or Path("runs") / f"{argv[0]}-{task.name}"
-    compare_out = Path("runs") / f"compare-{task.name}" if argv[0] != "compare" else out
-    try:
-        if argv[0] == "compare":
-            bad = [m for m in args.methods if m.upper() not in METHODS]
-            if bad:
-                raise RelayError(f"unknown method(s) {bad}; choose from {','.join(METHODS)}")
-            methods = tuple(m.upper() for m in args.methods)
-            if "MANUAL" in methods and not task.subtasks:
-                raise RelayError(f"task {task.name!r} lists no subtasks for MANUAL; drop it with --methods")
-            compare(task, out, seeds, every, args.episodes, methods=methods)
-        elif argv[0] == "alpha":
-            alpha_sweep(task, out, seeds, args.alphas, every, args.episodes, compare_out=compare_out)
-        elif argv[0] == "size":
-            size_sweep(task, out, seeds, args.fractions, every, args.episodes, compare_out)
-        else:
-            confusion_report(task, compare_out, seeds, every, args.episodes, out)
-        return 0
-    except RelayError as e:
-        print(f"relay.py: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"\nrelay.py: interrupted; finished runs are saved under {out}; run the same command to continue",
-              file=sys.stderr)
-        return 130
-
-
-# ---------------------------------------------------------------------------------------
 # CLI
 # ---------------------------------------------------------------------------------------
-def plot_rollouts(ro: Rollouts, path: Path, n: int = 5, obs_names: list[str] | None = None) -> bool:
-    """PNG of the first n evaluation rollouts: each observation entry over time, coloured
-    by the node in control, so the hand-overs are visible. False if matplotlib is missing."""
-    plt = _pyplot()
-    if plt is None:
-        return False
-    obs_dim = ro.obs[0].shape[1]
-    fig, axes = plt.subplots(obs_dim, 1, figsize=(8, 1.6 * obs_dim), sharex=True)
-    colours = plt.get_cmap("tab10")
-    for i in range(min(n, len(ro.obs))):
-        o, act = ro.obs[i], ro.active[i]
-        for d, ax in enumerate(np.atleast_1d(axes)):
-            for k in np.unique(act):  # one segment colour per node; NaN breaks the line elsewhere
-                y = np.where(act == k, o[:, d], np.nan)
-                ax.plot(np.arange(len(o)), y, color=colours(int(k) % 10), lw=1)
-            ax.set_ylabel(obs_names[d] if obs_names else f"obs[{d}]")
-    np.atleast_1d(axes)[-1].set_xlabel("step")
-    handles = {}
-    for i in range(min(n, len(ro.obs))):
-        for k in np.unique(ro.active[i]):
-            handles[int(k)] = plt.Line2D([], [], color=colours(int(k) % 10), label=f"node {k} in control")
-    fig.legend(handles=[handles[k] for k in sorted(handles)], loc="upper right", fontsize=8)
-    fig.suptitle(f"{min(n, len(ro.obs))} rollouts of the relay graph from rho")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return True
-
-
-NODE_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
-                (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]  # matplotlib's tab10
-
-
-def render_graph(task: Task, graph: list[Node], path: Path, seed: int, fps: int = 30) -> int:
-    """A GIF of the graph executing one episode from the original rho, each frame framed in
-    the colour of the node in control and labelled with it, so the hand-overs are visible.
-    Needs the render extra (pygame, pillow). Returns the number of frames."""
-    try:
-        from PIL import Image, ImageDraw
-    except ImportError:
-        raise RelayError('--render needs pillow and pygame: pip install -e ".[render]"') from None
-    env = task.make_env(render_mode="rgb_array")
-    every = max(1, round(env.metadata.get("render_fps", fps) / fps))  # about real time
-    env.close()
-    start = task.sample_states(task.mu_rho, task.sigma_rho, 1, np.random.default_rng(seed))
-    try:
-        ro = _rollouts(task, graph, start, seed, None, single_node=False, frame_every=every)
-    except gym.error.DependencyNotInstalled as e:
-        raise RelayError(f"--render: {e}") from None
-    images = []
-    for t, frame in ro.frames[0]:
-        k = int(ro.active[0][t])
-        img = Image.fromarray(frame)
-        draw = ImageDraw.Draw(img)
-        colour = NODE_COLOURS[k % len(NODE_COLOURS)]
-        draw.rectangle([0, 0, img.width - 1, img.height - 1], outline=colour, width=6)
-        draw.rectangle([6, 6, 186, 26], fill=colour)
-        draw.text((12, 10), f"node {k} in control  t={t}", fill=(255, 255, 255))
-        images.append(img)
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    return len(images)
-
-
 def episode_measures(task: Task, ro: Rollouts) -> dict:
-    """Means over the rollouts of the task's per-episode measures (None where it has none)."""
-    def mean(fn):
-        return None if fn is None else float(np.mean([fn(o) for o in ro.obs]))
-    return {"mean_distance": mean(task.distance), "mean_time_up": mean(task.time_up)}
+    """Means over the rollouts of the task's per-episode measures (Task.measures), as mean_NAME."""
+    return {f"mean_{k}": float(np.mean([fn(o) for o in ro.obs])) for k, fn in task.measures.items()}
 
 
 def summary(task: Task, graph: list[Node], ev: Rollouts, seed: int, wall: float | None,
             trained: list[Node] | None = None) -> dict:
     """The CLI's result table; with more than one node, node 0 alone from the same starts
     too (what the relay adds). `trained`: all nodes Alg. 1 trained, when it handed out fewer
-    (Task.keep_best); samples count them all. `wall`: seconds of this command (None when it
+    (Schedule.keep_best); samples count them all. `wall`: seconds of this command (None when it
     did not train everything itself: evaluate, resume; the nodes' own seconds are reported)."""
     alone = None
     if len(graph) > 1:
@@ -2105,8 +1467,8 @@ def print_summary(s: dict, log=print) -> None:
 
 
 def _measures(s: dict) -> str:
-    return (("" if s.get("mean_distance") is None else f", mean forward distance {s['mean_distance']:.2f} m")
-            + ("" if s.get("mean_time_up") is None else f", longest time up {s['mean_time_up']:.2f} s"))
+    return "".join(f", mean {k[5:].replace('_', ' ')} {v:.2f}" for k, v in s.items() if k.startswith("mean_")
+                   and k != "mean_return" and v is not None)
 
 
 def _error(e: Exception) -> int:
@@ -2129,9 +1491,6 @@ def _count(name):
             raise argparse.ArgumentTypeError(f"{name} must be {'>= 0' if name == '--seed' else '>= 1'}, got {v}")
         return v
     return parse
-
-
-ANALYSES = ("compare", "alpha", "size", "confusion")
 
 
 def make_run_folder(out: Path) -> None:
@@ -2161,13 +1520,11 @@ def plural(n: int, word: str) -> str:
     return f"{n} {word}" + ("" if n == 1 else "s")
 
 
-def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if argv and argv[0] in ANALYSES:
-        return analysis_main(argv)
+def parser() -> argparse.ArgumentParser:
     p = _Parser(prog="relay.py", description="Relay networks (Kumar, Ha, Liu, CoRL 2018): learn a graph of PPO "
                 "policies that relay to each other, or evaluate a saved one.",
-                epilog="Comparisons: relay.py {compare,alpha,size,confusion} TASK --help")
+                epilog="The paper's baselines and figures: experiments/baselines.py; pictures and videos of a run "
+                "folder: experiments/render.py; seed sweeps: experiments/seeds.py")
     p.add_argument("task", help=f"which task: {', '.join(sorted(TASKS))}, or FILE.py[:NAME], a Task of your own "
                    "(NAME, default `task`: a relay.Task or a function returning one)")
     p.add_argument("--out", type=Path, help="run folder (default runs/TASK)")
@@ -2176,20 +1533,20 @@ def main(argv=None) -> int:
     p.add_argument("--evaluate", type=Path, metavar="DIR", help="re-evaluate the graph saved in DIR, no training")
     p.add_argument("--episodes", type=_count("--episodes"), help="evaluation rollouts (default 100)")
     p.add_argument("--max-nodes", type=_count("--max-nodes"), help="stop Alg. 1 after this many nodes")
-    p.add_argument("--baseline", choices=["one"], help="train the ONE baseline with the graph's sample count")
-    p.add_argument("--samples", type=_count("--samples"), help="sample budget of --baseline (default: the graph's)")
     p.add_argument("--mode", choices=["auto", "manual"], help="auto: Alg. 1 with Eq. 3; manual: the task's listed "
                    "subtasks (default: the task's mode)")
-    p.add_argument("--render", action="store_true", help="with --evaluate: write DIR/graph.gif of one episode, "
-                   "coloured by the node in control")
     p.add_argument("--chains", type=_count("--chains"), help="Alg. 2: learn this many chains from the task's "
                    "chain roots, merging later chains into earlier ones")
     p.add_argument("--no-merge", action="store_true", help="with --chains: never merge (the paper's Gamma')")
     p.add_argument("--start-rule", choices=["value", "zone"], help="execution's first node: value (the paper: "
                    "highest V) or zone (ours: the shallowest node whose good zone holds the state); default: the task's")
+    return p
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    p = parser()
     args = p.parse_args(argv)
-    if args.render and args.evaluate is None:
-        p.error("--render needs --evaluate DIR")
     if args.no_merge and args.chains is None:
         p.error("--no-merge needs --chains N")
     torch.set_num_threads(1)  # small networks: 1 thread is as fast as 2 (benchmark/ppo_vs_sb3.py)
@@ -2198,76 +1555,197 @@ def main(argv=None) -> int:
     except RelayError as e:
         return _error(e)
     if args.episodes:
-        task.eval_episodes = args.episodes
+        task.schedule.eval_episodes = args.episodes
     if args.start_rule:
-        task.start_rule = args.start_rule
+        task.alg2.start_rule = args.start_rule
     out = args.out or Path("runs") / (task.name if args.chains is None else
                                       f"{task.name}-chains{args.chains}" + ("-nomerge" if args.no_merge else ""))
-    t0 = time.perf_counter()
     try:
         if args.evaluate is not None:
-            if not args.evaluate.is_dir():
-                raise RelayError(f"run folder {args.evaluate} " + ("is a file, not a folder" if args.evaluate.exists()
-                                                                    else "does not exist"))
-            graph, trained = handed_out(task, args.evaluate)
-            ev = evaluate(task, graph, args.seed + 7)
-            s = summary(task, graph, ev, args.seed, None, trained)
-            if any(n.chain for n in graph):
-                s["chains"] = chain_summary(task, graph, args.seed + 7)
-            print_summary(s)
-            if "chains" in s and plot_graph(task, graph, args.evaluate / "graph.png"):
-                print(f"graph picture: {args.evaluate / 'graph.png'}")
-            if plot_rollouts(ev, args.evaluate / "rollouts.png", obs_names=task.obs_names):
-                print(f"rollout plot: {args.evaluate / 'rollouts.png'}")
-            if args.render:
-                n = render_graph(task, graph, args.evaluate / "graph.gif", args.seed + 7)
-                print(f"video of one episode ({n} frames): {args.evaluate / 'graph.gif'}")
-            return 0
-        if args.baseline == "one":
-            samples = args.samples
-            if samples is None:
-                sfile = out / "summary.json"
-                if not sfile.exists():
-                    raise RelayError(f"--baseline one needs --samples N or a finished relay run in {out}")
-                samples = json.loads(sfile.read_text())["samples"]
-            graph = train_one(task, samples, args.seed)
-            save_graph(task, graph, out / "one", args.seed)
-            ev = evaluate(task, graph, args.seed + 7)
-            s = summary(task, graph, ev, args.seed, time.perf_counter() - t0)
-            s["method"] = "ONE"
-            (out / "one" / "summary.json").write_text(json.dumps(s, indent=1))
-            print_summary(s)
-            return 0
-        if not args.resume and (out / "graph.json").exists():
-            raise RelayError(f"{out} already holds a trained graph; pass --resume to continue it or --out to start anew")
-        if args.resume and not out.is_dir():
-            raise RelayError(f"--resume: there is no run folder {out}; drop --resume to start a new run there")
-        make_run_folder(out)
-        mode = args.mode or task.mode
-        learn_relay_networks(task, out, args.seed, args.resume, args.max_nodes, mode=mode,
-                             chains=args.chains, merge=not args.no_merge)
-        graph, trained = handed_out(task, out)  # what --evaluate will load, too
-        ev = evaluate(task, graph, args.seed + 7)
-        s = summary(task, graph, ev, args.seed, None if args.resume else time.perf_counter() - t0, trained)
-        s["method"] = mode.upper()
-        if args.chains is not None:
-            s["chains"], s["merge"] = chain_summary(task, graph, args.seed + 7), not args.no_merge
-        write_atomic(out / "summary.json", json.dumps(s, indent=1))  # last: a readable one means the run ended
-        print_summary(s)
-        plotted = plot_rollouts(ev, out / "rollouts.png", obs_names=task.obs_names)
-        if args.chains is not None and plot_graph(task, graph, out / "graph.png"):
-            print(f"graph picture: {out / 'graph.png'}")
-        print(f"graph and summary saved in {out}/" + (" (and rollouts.png)" if plotted else ""))
-        return 0
+            return evaluate_folder(task, args.evaluate, args.seed)
+        return train_folder(task, out, args)
     except RelayError as e:
-        print(f"relay.py: error: {e}", file=sys.stderr)
-        return 2
+        return _error(e)
     except NonFiniteError as e:
         print(f"relay.py: stopped: {e}; {saved_nodes(out, argv)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"\nrelay.py: interrupted; {saved_nodes(out, argv)}", file=sys.stderr)
         return 130
+
+
+def evaluate_folder(task: Task, folder: Path, seed: int) -> int:
+    """--evaluate DIR: the saved graph Alg. 1 handed out, from the original rho, and its summary."""
+    if not folder.is_dir():
+        raise RelayError(f"run folder {folder} " + ("is a file, not a folder" if folder.exists() else "does not exist"))
+    graph, trained = handed_out(task, folder)
+    ev = evaluate(task, graph, seed + 7)
+    s = summary(task, graph, ev, seed, None, trained)
+    if any(n.chain for n in graph):
+        s["chains"] = chain_summary(task, graph, seed + 7)
+    print_summary(s)
+    return 0
+
+
+def train_folder(task: Task, out: Path, args) -> int:
+    """Learn the graph into the run folder `out` (or resume it), then evaluate it and write summary.json."""
+    t0 = time.perf_counter()
+    if not args.resume and (out / "graph.json").exists():
+        raise RelayError(f"{out} already holds a trained graph; pass --resume to continue it or --out to start anew")
+    if args.resume and not out.is_dir():
+        raise RelayError(f"--resume: there is no run folder {out}; drop --resume to start a new run there")
+    make_run_folder(out)
+    mode = args.mode or task.mode
+    learn_relay_networks(task, out, args.seed, args.resume, args.max_nodes, mode=mode,
+                         chains=args.chains, merge=not args.no_merge)
+    graph, trained = handed_out(task, out)  # what --evaluate will load, too
+    ev = evaluate(task, graph, args.seed + 7)
+    s = summary(task, graph, ev, args.seed, None if args.resume else time.perf_counter() - t0, trained)
+    s["method"] = mode.upper()
+    if args.chains is not None:
+        s["chains"], s["merge"] = chain_summary(task, graph, args.seed + 7), not args.no_merge
+    write_atomic(out / "summary.json", json.dumps(s, indent=1))  # last: a readable one means the run ended
+    print_summary(s)
+    print(f"graph and summary saved in {out}/; pictures: python experiments/render.py {shlex.quote(args.task)} {out}")
+    return 0
+
+
+
+# ---------------------------------------------------------------------------------------
+# Tasks, as data: cartpole swing-up (Appendix B.1), planar robots (B.2-B.4), humanoid (B.5)
+# ---------------------------------------------------------------------------------------
+def cartpole_success(obs: np.ndarray, failed: bool) -> bool:
+    """Still on the track at the time limit, pole within ~18 deg of upright for the last 1 s."""
+    return (not failed) and len(obs) > 50 and bool(np.all(obs[-50:, 1] > 0.95))
+
+
+def cartpole_side(obs: np.ndarray) -> str:
+    """The side the pole is caught from: sin theta where it last came within 45 deg of upright
+    (theta > 0 leans the pole towards -x, "left")."""
+    up = obs[:, 1] > math.cos(math.pi / 4)
+    entries = np.flatnonzero(up[1:] & ~up[:-1]) + 1
+    if not len(entries):
+        return "upright throughout" if up.all() else "never up"
+    return "left" if obs[entries[-1], 2] > 0 else "right"
+
+
+def cartpole_task() -> Task:
+    pi = math.pi
+    return Task(
+        name="cartpole",
+        make_env=lambda **kw: gym.make("RelayCartpoleSwingUp-v0", disable_env_checker=True, **kw),
+        obs_of_state=envs.CartpoleSwingUp.observation_of_state,
+        constraint=envs.CartpoleSwingUp.constraint,
+        # state [x, theta, x_dot, theta_dot]; theta = 0 upright, pi hanging
+        mu_rho=np.array([0.0, pi, 0.0, 0.0]), sigma_rho=np.array([0.05, 0.05, 0.05, 0.05]),
+        # wide start distributions: a node's good zone lies inside the region it trained on,
+        # so the width of rho_k sets how far each Eq. 3 step can reach
+        mu_rho0=np.zeros(4), sigma_rho0=np.array([0.3, 0.8, 0.5, 1.5]),
+        sigma_node=np.array([0.3, 0.8, 0.5, 1.5]),
+        # |x| <= 0.5: otherwise Eq. 3 lowers V most cheaply by pushing the cart towards the track end
+        state_low=np.array([-0.5, -4.0, -5.0, -10.0]), state_high=np.array([0.5, 4.0, 5.0, 10.0]),
+        root_termination=lambda obs: obs[:, 1] < 0.0,  # pole below horizontal (Appendix B.1)
+        success=cartpole_success, schedule=Schedule(root_steps=200_000, node_steps=300_000, node_success=0.85),
+        # MANUAL mode (--mode manual, the paper's MANUAL baseline): a user's chain upright -> horizontal -> hanging
+        subtasks=[Subtask(np.zeros(4), np.array([0.3, 0.8, 0.5, 1.5]), None),
+                  Subtask(np.array([0.0, pi / 2, 0.0, 0.0]), np.array([0.3, 0.8, 0.5, 1.5]), 0),
+                  Subtask(np.array([0.0, pi, 0.0, 0.0]), np.array([0.3, 0.8, 0.5, 1.5]), 1)],
+        angles=(1,),
+        # Alg. 2 (--chains 2): the first root leans right (theta < 0: towards +x), the second
+        # left; one-sided (sigma_theta 0.2, sigma_theta_dot 0.5), so that each root's good zone
+        # lies on its side (with 0.4 and 1.5 both chains' Eq. 3 steps went to theta < 0)
+        alg2=Alg2(roots=[(np.array([0.0, -0.5, 0.0, 0.0]), np.array([0.3, 0.2, 0.5, 0.5])),
+                         (np.array([0.0, 0.5, 0.0, 0.0]), np.array([0.3, 0.2, 0.5, 0.5]))], direction=cartpole_side),
+    )
+
+
+def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
+    """A PlanarRobot task: rho = the named start `start` with small noise, rho_0 = standing
+    with wider noise (the root's simpler task), states [x, y, theta, q, x_dot, y_dot,
+    theta_dot, q_dot] with x fixed at 0 (nothing depends on it), C(s) = the robot's
+    constraint plus "resting on the ground"."""
+    n = len(cls.links) - 1
+    starts = cls.named_starts()
+    q_lo, q_hi = np.array([l.limits for l in cls.links[1:]]).T
+
+    def per_entry(y, theta, q, v, omega, q_dot):  # a vector over the state layout, x entry 0
+        return np.array([0.0, y, theta, *[q] * n, v, v, omega, *[q_dot] * n])
+    task = Task(
+        name=name,
+        make_env=lambda **kw: gym.make(env_id, disable_env_checker=True, **kw),
+        obs_of_state=cls.observation_of_state,
+        constraint=cls.resting_constraint, valid_state=cls.valid_state,
+        mu_rho=starts[start], sigma_rho=per_entry(0.005, 0.005, 0.005, 0.005, 0.005, 0.005),
+        mu_rho0=starts["standing"], sigma_rho0=per_entry(0.0, 0.1, 0.1, 0.2, 0.5, 0.5),
+        sigma_node=per_entry(0.0, 0.2, 0.2, 0.3, 1.0, 1.0),
+        state_low=np.array([0.0, 0.0, -math.pi, *q_lo, -3.0, -3.0, -10.0, *[-15.0] * n]),
+        state_high=np.array([0.0, 2.0, math.pi, *q_hi, 3.0, 3.0, 10.0, *[15.0] * n]),
+        root_termination=lambda obs: cls.root_failed(np.hstack([np.zeros((len(obs), 1)), obs])),
+        success=cls.success_rule(), measures={"distance": cls.forward_distance, "time_up": cls.time_up},
+        schedule=Schedule(root_steps=600_000, node_steps=1_500_000, min_steps=300_000, patience=6, node_success=0.8,
+                          node_eval_every=25, node_eval_episodes=16, max_nodes=5, success_target=0.8),
+    )
+    lean = np.zeros(len(starts["standing"]))
+    lean[2] = 0.15  # torso pitch (theta > 0 leans back)
+    # Alg. 2 (--chains 2, the paper's hopper): the first root leans back, the second forward
+    task.alg2.roots = [(starts["standing"] + lean, task.sigma_rho0), (starts["standing"] - lean, task.sigma_rho0)]
+    return configured(task, **overrides)
+
+
+def humanoid_task(assist: float = 2000.0) -> Task:
+    """Humanoid walks (Appendix B.5) in MANUAL mode: node 0 learns to walk with the torso
+    pitch assist on (envs.PlanarHumanoid's 2-D stand-in for the paper's sagittal-plane
+    restriction); node 1 learns without it, from standing with its pitch and joints
+    disturbed, to bring the robot back to states node 0's V calls good. At run time the
+    physics is unconstrained and the executor may switch to any node (non-parent switching)."""
+    cls = envs.PlanarHumanoid
+    task = robot_task("humanoid", "RelayPlanarHumanoid-v0", cls, "standing", switching="any", mode="manual",
+                      root_steps=1_500_000, node_steps=1_500_000, success_target=0.9)
+    n = len(cls.links) - 1
+    disturbed = np.array([0.0, 0.0, 0.3, *[0.2] * n, 0.5, 0.5, 1.0, *[1.0] * n])
+    task.subtasks = [Subtask(task.mu_rho0, task.sigma_rho0, None, {"torso_assist": assist}),
+                     Subtask(task.mu_rho0, disturbed, 0, {})]
+    return task
+
+
+TASKS: dict[str, Callable[[], Task]] = {
+    "cartpole": cartpole_task,
+    "hopper": lambda: robot_task("hopper", "RelayHopper-v0", envs.Hopper, "supine"),
+    "walker-push": lambda: robot_task("walker-push", "RelayWalker2D-v0", envs.Walker2D, "pushed", success_target=0.9),
+    # gamma 0.998: V looks ~4 s ahead, not ~1 s, and a walker can fall seconds after a hand-over;
+    # check_success: a node's check from rho_k allows a fall before it gets up and walks (see
+    # PlanarRobot.recovered_rule), else the checks keep "stay balanced" policies that cannot get up;
+    # node_tries 3: whether node 1's PPO finds the hand-over at all varies from seed to seed;
+    # settle 0.2 s: a get-up's swing through the root's bounds for under 0.2 s is not yet up
+    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7,
+                                 ppo=PPOConfig(gamma=0.998), check_success=envs.Walker2D.recovered_rule(),
+                                 node_tries=3, success=envs.Walker2D.success_rule(settle=0.2)),
+    "humanoid": humanoid_task,
+}
+
+
+def get_task(spec: str) -> Task:
+    """A built-in task by name, or a user's own from FILE.py[:NAME]: NAME (default `task`) is
+    a Task, or a function of no arguments that returns one. RelayError (one line) otherwise."""
+    if spec in TASKS:
+        return TASKS[spec]()
+    file, _, name = spec.partition(":")
+    if not file.endswith(".py"):
+        raise RelayError(f"unknown task {spec!r}: choose from {', '.join(sorted(TASKS))}, or give FILE.py[:NAME]")
+    if not Path(file).is_file():
+        raise RelayError(f"task file {file} does not exist")
+    import importlib.util
+    module_spec = importlib.util.spec_from_file_location(Path(file).stem, file)
+    module = importlib.util.module_from_spec(module_spec)
+    try:
+        module_spec.loader.exec_module(module)
+    except Exception as e:
+        raise RelayError(f"task file {file} does not import: {type(e).__name__}: {e}") from None
+    obj = getattr(module, name or "task", None)
+    task = obj() if callable(obj) and not isinstance(obj, Task) else obj
+    if not isinstance(task, Task):
+        raise RelayError(f"{file} has no Task named {name or 'task'!r} (a relay.Task or a function returning one)")
+    return task
 
 
 if __name__ == "__main__":

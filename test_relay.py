@@ -4,10 +4,10 @@ Tiny budgets, seeded, no wall-clock asserts. Run: pytest
 """
 import copy
 import csv
-import dataclasses
 import json
 import math
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -24,6 +24,9 @@ from gymnasium.utils.env_checker import check_env
 
 import envs
 import relay
+sys.path.insert(0, str(Path(__file__).parent / "experiments"))
+import baselines  # noqa: E402  (the paper's experiments, beside the method)
+import render  # noqa: E402
 from ppo import PPO, Agent, NonFiniteError, PPOConfig, clip_grad_norm, fit_value, gae
 
 torch.set_num_threads(1)
@@ -50,15 +53,10 @@ def value_agent(obs_dim, act_dim, feature: int, scale: float = 100.0) -> Agent:
 
 
 def small_task(**changes) -> relay.Task:
-    task = relay.cartpole_task()
-    task.ppo = PPOConfig(n_envs=2, n_steps=64, epochs=2, minibatch=64, hidden=(16, 16))
-    for k, v in dict(root_steps=256, node_steps=256, node_eval_every=2, node_eval_episodes=2, eval_episodes=4,
-                     threshold_samples=8, regression_episodes=2, max_nodes=2,
-                     keep_best=False).items():  # the paper's Alg. 1; keep_best has its own tests
-        setattr(task, k, v)
-    for k, v in changes.items():
-        setattr(task, k, v)
-    return task
+    tiny = dict(ppo=PPOConfig(n_envs=2, n_steps=64, epochs=2, minibatch=64, hidden=(16, 16)), root_steps=256,
+                node_steps=256, node_eval_every=2, node_eval_episodes=2, eval_episodes=4, threshold_samples=8,
+                regression_episodes=2, max_nodes=2, keep_best=False)  # the paper's Alg. 1; keep_best has its own tests
+    return relay.configured(relay.cartpole_task(), **{**tiny, **changes})
 
 
 def run_cli(*args, cwd=HERE):
@@ -190,7 +188,7 @@ def test_compute_threshold_labels_by_mean_return_of_unfailed_rollouts():
     relay.set_threshold(task, graph[0], info)
     v, v_bar = relay.value(graph[0], info["start_obs"]), graph[0].v_bar
     assert len(v) == 12
-    ro = relay._rollouts(task, graph, info["starts"], 1, 0, single_node=True)
+    ro = relay.rollout_node(task, graph, 0, info["starts"], 1)
     assert ro.failed.all()  # the do-nothing policy lets every pole fall below horizontal (T_0)
     R_bar = ro.discounted.mean()  # our fallback when no rollout survives; else the mean over survivors
     assert info["R_bar"] == pytest.approx(R_bar)
@@ -210,7 +208,7 @@ def test_alg3_r_bar_is_the_mean_return_of_the_rollouts_that_did_not_fail():
     th = relay.compute_threshold(task, graph, 1, seed=0)
     drawn = task.sample_states(child.mu, math.sqrt(1.5) * child.sigma, 16, np.random.default_rng(0))
     np.testing.assert_array_equal(th["starts"], drawn)  # line 3: M starts from N(mu_k, 1.5 Sigma_k)
-    ro = relay._rollouts(task, graph, th["starts"], 0, 1, single_node=True)
+    ro = relay.rollout_node(task, graph, 1, th["starts"], 0)
     assert 0 < ro.failed.sum() < len(ro.failed)  # both kinds of rollout
     assert th["R_bar"] == pytest.approx(ro.discounted[~ro.failed].mean())  # line 6: the unfailed ones only
     assert th["R_bar"] != pytest.approx(ro.discounted.mean())
@@ -316,6 +314,44 @@ def test_root_hook_ends_on_t0_with_no_bonus():
     end, _ = relay.relay_hook(task, graph, 0)(obs)
     assert not end.any()
 
+
+
+def test_eq4_the_rollouts_return_adds_the_bonus_alpha_v_parent_discounted_at_the_handover_step():
+    # J(tau) = sum_t gamma^t r_t + alpha gamma^t_f V_parent(s_tf) for a hand-over at t_f; a
+    # rollout that fails while in the parent's zone ends as a failure, with no bonus
+    task = relay.cartpole_task()
+    graph = two_node_graph(task, 0.0)
+    graph[0].v_bar = float(relay.value(graph[0], task.obs_of_state(np.array([[0, 1.0, 0, 0]])).astype(np.float32))[0])
+    starts = np.array([[0, 1.5, 0, -6.0],  # swings into the zone |theta| < 1 after a few steps
+                       [1.99, 0.5, 5.0, 0.0]])  # in the zone, and off the track in its first step
+    ro = relay.rollout_node(task, graph, 1, starts, 0)
+    gamma, rew = task.ppo.gamma, ro.rewards[0]
+    assert ro.handed[0] and not ro.failed[0] and len(rew) > 3
+    t_f = len(rew) - 1
+    env_r = np.append(rew[:-1], ro.returns[0] - rew[:-1].sum())  # the env's own rewards (returns has no bonus)
+    v_tf = float(relay.value(graph[0], ro.obs[0][-1:])[0])
+    assert v_tf > graph[0].v_bar
+    expected = np.sum(gamma ** np.arange(len(env_r)) * env_r) + gamma ** t_f * task.alpha * v_tf
+    assert ro.discounted[0] == pytest.approx(expected, rel=1e-9)
+    assert rew[-1] == pytest.approx(env_r[-1] + task.alpha * v_tf, rel=1e-6)  # PPO sees it on the hand-over step
+    assert ro.failed[1] and not ro.handed[1] and len(ro.rewards[1]) == 1
+    assert ro.discounted[1] == pytest.approx(ro.returns[1])  # no bonus for a failure
+
+
+def test_regression_targets_bootstrap_a_time_limit_cut_with_v_but_not_a_failure_or_a_handover():
+    task = relay.cartpole_task()
+    node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), t0=True)
+    obs = [task.obs_of_state(np.array([[0, th, 0, 0] for th in (0.3, 0.2, 0.1)])).astype(np.float32)] * 3
+    rewards = [np.array([1.0, 2.0])] * 3
+    ro = relay.Rollouts(np.zeros(3), np.zeros(3), np.array([False, True, False]), np.array([False, False, True]),
+                        task.success, np.full(3, 2), np.stack([o[0] for o in obs]), obs, [np.zeros(3, int)] * 3,
+                        rewards)
+    X, Y = relay.regression_targets(task, node, ro)
+    gamma, v_end = task.ppo.gamma, float(relay.value(node, obs[0][-1:])[0])
+    assert v_end > 1.0  # a bootstrap that is missing shows
+    np.testing.assert_allclose(X, np.concatenate([o[:-1] for o in obs]))
+    np.testing.assert_allclose(Y[:2], [1 + gamma * (2 + gamma * v_end), 2 + gamma * v_end], rtol=1e-6)  # cut: + V
+    np.testing.assert_allclose(Y[2:], [1 + gamma * 2, 2, 1 + gamma * 2, 2], rtol=1e-6)  # failed, handed: no V
 
 def test_ppo_pays_the_hook_bonus_only_when_the_hook_ends_the_episode():
     task = relay.cartpole_task()
@@ -489,12 +525,25 @@ def test_alg1_builds_a_chain_checkpoints_it_and_resumes(tmp_path):
     meta = json.loads((tmp_path / "graph.json").read_text())
     meta["nodes"] = meta["nodes"][:1]
     (tmp_path / "graph.json").write_text(json.dumps(meta))
-    task.success_target = 2.0  # never satisfied: keep adding nodes up to max_nodes
+    task.schedule.success_target = 2.0  # never satisfied: keep adding nodes up to max_nodes
     resumed = relay.learn_relay_networks(task, tmp_path, seed=0, resume=True, log=lambda *_: None)
     assert len(resumed) == 2
     np.testing.assert_array_equal(resumed[0].agent.act(obs.astype(np.float32)),
                                   graph[0].agent.act(obs.astype(np.float32)))
 
+
+
+def test_alg1_line12_gives_each_next_node_eq3s_answer_and_line17_its_edge_to_the_node_before(tmp_path):
+    task = small_task(success_target=2.0, max_nodes=3)  # never done: three nodes
+    lines = []
+    graph = relay.learn_relay_networks(task, tmp_path, seed=0, log=lines.append)
+    assert [n.parent for n in graph] == [None, 0, 1]  # a chain: node k+1 relays to node k
+    answers = [json.loads(re.search(r"mu_rho_\d+ = (\[[^\]]*\])", l).group(1)) for l in lines if l.startswith("Eq. 3 ")]
+    assert len(answers) == 2
+    for k in (1, 2):
+        np.testing.assert_allclose(graph[k].mu, answers[k - 1], atol=5e-4)  # rho_k's mean is Eq. 3's answer
+        np.testing.assert_array_equal(graph[k].sigma, task.sigma_node)
+        assert np.abs(graph[k].mu - task.mu_rho).max() > 1e-2  # not the original rho's mean
 
 def test_resume_is_the_same_as_an_uninterrupted_run(tmp_path):
     task = small_task(success_target=2.0)
@@ -558,7 +607,7 @@ def pendulum_task(**changes) -> relay.Task:
     tiny = dict(ppo=PPOConfig(n_envs=2, n_steps=64, epochs=2, hidden=(16, 16)), root_steps=256, node_steps=256,
                 node_eval_every=2, node_eval_episodes=2, eval_episodes=4, threshold_samples=8,
                 regression_episodes=2, max_nodes=2)
-    return dataclasses.replace(relay.get_task(str(PENDULUM)), **{**tiny, **changes})
+    return relay.configured(relay.get_task(str(PENDULUM)), **{**tiny, **changes})
 
 
 def test_the_readmes_own_task_example_is_the_file_the_tests_train():
@@ -587,7 +636,7 @@ def test_rollout_plot_is_written(tmp_path):
     graph = two_node_graph(task, 0.0)
     graph[0].v_bar = float(relay.value(graph[0], task.obs_of_state(np.array([[0, 1.0, 0, 0]])).astype(np.float32))[0])
     ro = relay.execute(task, graph, np.array([[0, 1.5, 0, -6.0]]), seed=0, start_node=1)
-    assert relay.plot_rollouts(ro, tmp_path / "r.png", obs_names=task.obs_names)
+    assert render.plot_rollouts(ro, tmp_path / "r.png", obs_names=render.obs_names(task))
     assert (tmp_path / "r.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -596,7 +645,7 @@ def test_rollouts_record_the_start_observation_and_every_step():
     graph = two_node_graph(task, v_bar=1e9)
     starts = np.array([[0.1, 0.2, 0.0, 0.0], [-0.3, 2.5, 0.5, 1.0]])
     for single in (False, True):
-        ro = relay._rollouts(task, graph, starts, 0, 1, single_node=single)
+        ro = relay.rollout_node(task, graph, 1, starts, 0) if single else relay.execute(task, graph, starts, 0, 1)
         np.testing.assert_allclose(ro.start_obs, task.obs_of_state(starts), atol=1e-6)  # Alg. 3 needs V(s_i) of the start
         for o, r, a in zip(ro.obs, ro.rewards, ro.active):
             assert len(o) == len(r) + 1 == len(a)
@@ -799,7 +848,7 @@ def test_cli_stops_on_nan_with_a_message_and_keeps_finished_nodes(tmp_path, caps
     task = pendulum_task()
     good = relay.learn_relay_networks(task, tmp_path, seed=0, max_nodes=1, log=lambda *_: None)
     task.make_env = lambda: NaNAfter(gym.make("Pendulum-v1"), 40)
-    task.success_target = 2.0  # never met: Alg. 1 goes on to train node 1, which meets the NaN
+    task.schedule.success_target = 2.0  # never met: Alg. 1 goes on to train node 1, which meets the NaN
     monkeypatch.setitem(relay.TASKS, "pendulum", lambda: task)
     assert relay.main(["pendulum", "--out", str(tmp_path), "--resume"]) == 1
     err = capsys.readouterr().err
@@ -900,18 +949,18 @@ def test_robot_success_needs_getting_up_not_falling_and_moving_forward():
     still = gets_up.copy()
     still[:, i_xdot] = 0.1  # 0.4 m after getting up
     assert not task.success(still, False)
-    assert task.distance(obs) == pytest.approx(1000 * 1.0 * envs.Hopper.dt)
+    assert task.measures["distance"](obs) == pytest.approx(1000 * 1.0 * envs.Hopper.dt)
     dt = envs.Hopper.dt
-    assert task.time_up(obs) == pytest.approx(1001 * dt) and task.time_up(lying) == 0.0
-    assert task.time_up(gets_up) == pytest.approx(501 * dt) and task.time_up(falls) == pytest.approx(300 * dt)
+    assert task.measures["time_up"](obs) == pytest.approx(1001 * dt) and task.measures["time_up"](lying) == 0.0
+    assert task.measures["time_up"](gets_up) == pytest.approx(501 * dt) and task.measures["time_up"](falls) == pytest.approx(300 * dt)
     passes = gets_up.copy()
     passes[100:110, 0] = 1.2  # passing through the bounds on the way up: the longest stretch counts
-    assert task.time_up(passes) == pytest.approx(501 * dt)
+    assert task.measures["time_up"](passes) == pytest.approx(501 * dt)
 
 
 def test_a_nodes_check_may_allow_a_fall_before_the_robot_gets_up_and_walks():
     cls = envs.Walker2D
-    strict, recovered = relay.robot_success(cls), relay.robot_recovered(cls)
+    strict, recovered = cls.success_rule(), cls.recovered_rule()
     T, i_xdot = 1001, len(cls.links) + 1
     obs = np.zeros((T, 17))
     obs[:, 0], obs[:, i_xdot] = 1.2, 1.0  # a start already up (a lean), upright all along at 1 m/s
@@ -925,12 +974,12 @@ def test_a_nodes_check_may_allow_a_fall_before_the_robot_gets_up_and_walks():
     up_late = falls_gets_up.copy()
     up_late[:900, 0] = 0.2  # up only for the last 0.8 s: 0.8 m
     assert not recovered(up_late, False)
-    assert relay.TASKS["walker"]().check_success is not None and relay.TASKS["hopper"]().check_success is None
+    assert relay.TASKS["walker"]().schedule.check_success is not None and relay.TASKS["hopper"]().schedule.check_success is None
 
 
 def test_a_get_up_is_up_once_the_torso_stays_in_the_bounds_for_settle_seconds():
     cls = envs.Walker2D
-    strict, settled = relay.robot_success(cls), relay.robot_success(cls, settle=0.2)
+    strict, settled = cls.success_rule(), cls.success_rule(settle=0.2)
     T, i_xdot, n = 1001, len(cls.links) + 1, round(0.2 / cls.dt)
     lying = np.zeros((T, 17))
     lying[:, 0], lying[:, i_xdot] = 0.2, 1.0
@@ -962,20 +1011,33 @@ def test_a_nodes_checks_use_the_tasks_check_success():
     assert samples[True] == 128 * 6 and samples[False] == 128 * 2
 
 
-def test_cli_renders_the_graph_with_the_node_in_control(tmp_path):
+def run_script(script, *args):
+    return subprocess.run([sys.executable, str(HERE / "experiments" / script), *args], capture_output=True,
+                          text=True, cwd=HERE, timeout=300)
+
+
+
+@pytest.mark.parametrize("script", ["baselines.py", "render.py", "seeds.py"])
+def test_every_experiment_script_says_how_to_run_it(script):
+    p = run_script(script, "--help")
+    assert p.returncode == 0 and "usage" in (p.stdout + p.stderr).lower() and "Traceback" not in p.stderr, p.stderr
+
+def test_render_script_draws_the_graph_with_the_node_in_control(tmp_path):
     pytest.importorskip("pygame")
     PIL = pytest.importorskip("PIL.Image")
     task = relay.cartpole_task()
     graph = two_node_graph(task, 0.0)
     graph[0].v_bar = float(relay.value(graph[0], task.obs_of_state(np.array([[0, 0.5, 0, 0]])).astype(np.float32))[0])
     relay.save_graph(task, graph, tmp_path, seed=0)
-    p = run_cli("cartpole", "--evaluate", str(tmp_path), "--episodes", "2", "--render")
+    p = run_script("render.py", "cartpole", str(tmp_path), "--episodes", "2", "--gif")
     assert p.returncode == 0 and "graph.gif" in p.stdout, p.stderr
+    assert (tmp_path / "graph.png").read_bytes()[:4] == (tmp_path / "rollouts.png").read_bytes()[:4] == b"\x89PNG"
     gif = PIL.open(tmp_path / "graph.gif")
     assert gif.n_frames > 100  # 400 steps, every 2nd
     corner = np.array(gif.convert("RGB"))[2, 2]  # the frame's border has the colour of the node in control
-    assert tuple(corner) in [relay.NODE_COLOURS[0], relay.NODE_COLOURS[1]]
-    assert run_cli("cartpole", "--render").returncode == 2
+    assert tuple(corner) in [render.NODE_COLOURS[0], render.NODE_COLOURS[1]]
+    p = run_script("render.py", "cartpole", str(tmp_path / "nothing"))
+    assert p.returncode == 2 and "does not exist" in p.stderr and "Traceback" not in p.stderr
 
 
 # ------------------------------------------------------------------ baselines and analyses (paper, Experiments)
@@ -990,17 +1052,17 @@ def tiny_compare_task():
 def comparison(tmp_path_factory):
     out = tmp_path_factory.mktemp("compare")
     task = tiny_compare_task()
-    table = relay.compare(task, out, [0], every=128, episodes=3, log=lambda *_: None)
+    table = baselines.compare(task, out, [0], every=128, episodes=3, log=lambda *_: None)
     return task, out, table
 
 
 def test_every_baseline_trains_and_records_a_testing_curve(comparison):
     task, out, table = comparison
-    assert list(table) == list(relay.METHODS)
+    assert list(table) == list(baselines.METHODS)
     lines = (out / "curves.csv").read_text().splitlines()
     assert lines[0] == "method,seed,samples,mean_return,success_rate"
     rows = [l.split(",") for l in lines[1:]]
-    for m in relay.METHODS:
+    for m in baselines.METHODS:
         samples = [int(r[2]) for r in rows if r[0] == m]
         assert len(samples) >= 3 and samples == sorted(samples)  # a curve, in training order
         assert all(0.0 <= float(r[4]) <= 1.0 for r in rows if r[0] == m)
@@ -1016,7 +1078,7 @@ def test_one_has_as_many_hidden_neurons_as_the_whole_graph(comparison):
     auto = relay.load_graph(task, out / "seed0" / "auto", 0)
     one = relay.load_graph(task, out / "seed0" / "one", 0)
     assert sum(one[0].agent.hidden) == sum(sum(n.agent.hidden) for n in auto)
-    assert relay.one_hidden(relay.cartpole_task(), [auto[0]] * 3, 1.5) == (288, 288)  # 3 nodes of 64, 150 %
+    assert baselines.one_hidden(relay.cartpole_task(), [auto[0]] * 3, 1.5) == (288, 288)  # 3 nodes of 64, 150 %
 
 
 def test_nr_pays_no_bonus_never_hands_over_and_runs_the_highest_value(comparison):
@@ -1029,7 +1091,7 @@ def test_nr_pays_no_bonus_never_hands_over_and_runs_the_highest_value(comparison
     obs = task.obs_of_state(task.sample_states(task.mu_rho, task.sigma_node, 16, np.random.default_rng(0)))
     end, bonus = relay.relay_hook(task, nr, 1)(obs.astype(np.float32))
     assert not end.any() and np.all(bonus == 0)
-    ro = relay.execute(relay._with(task, switching="max"), nr, task.mu_rho[None], seed=0)
+    ro = relay.execute(relay.configured(task, switching="max"), nr, task.mu_rho[None], seed=0)
     v = np.stack([relay.value(n, ro.obs[0]) for n in nr])
     np.testing.assert_array_equal(ro.active[0], np.argmax(v, 0))  # every step, the highest V
 
@@ -1037,19 +1099,21 @@ def test_nr_pays_no_bonus_never_hands_over_and_runs_the_highest_value(comparison
 def test_cl_is_one_policy_warm_started_through_the_stages(tmp_path):
     task = tiny_compare_task()
     auto = relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda *_: None)
-    seen = []
-    real = relay.train_node
+    seen, mus = [], []
+    real = baselines.train_node
 
-    def spy(*a, **kw):
+    def spy(*a, **kw):  # the real train_node, recording which agent and rho_k each stage starts from
         seen.append(kw.get("agent"))
+        mus.append(a[2])
         return real(*a, **kw)
-    relay.train_node = spy
+    baselines.train_node = spy
     try:
-        cl = relay.train_cl(task, auto, seed=0, log=lambda *_: None)
+        cl = baselines.train_cl(task, auto, seed=0, log=lambda *_: None)
     finally:
-        relay.train_node = real
+        baselines.train_node = real
     assert len(cl) == 1 and cl[0].samples == sum(n.samples for n in auto)
     assert seen[0] is None and seen[1] is cl[0].agent  # stage 1 continued stage 0's policy
+    assert [m.tolist() for m in mus] == [n.mu.tolist() for n in auto]  # rho_0, ..., rho_K in that order
 
 
 def test_confusion_matrices_before_and_after_the_value_regression(comparison):
@@ -1059,15 +1123,36 @@ def test_confusion_matrices_before_and_after_the_value_regression(comparison):
             m = np.array(n.confusion[when]["matrix"])
             assert m.sum() == 100 and 0 <= n.confusion[when]["accuracy"] <= 1
         assert n.confusion["after"]["v_bar"] == n.v_bar
-    rows = relay.confusion_report(task, out, [0], 128, 3, out / "conf", log=lambda *_: None)
+    rows = baselines.confusion_report(task, out, [0], 128, 3, out / "conf", log=lambda *_: None)
     assert {r["when"] for r in rows} == {"before", "after"} and (out / "conf" / "confusion.csv").exists()
 
+
+
+def test_confusion_matrices_before_use_the_value_net_from_before_the_regression():
+    task = small_task(threshold_samples=8, confusion_episodes=8)
+    graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), t0=True)]
+    th = relay.compute_threshold(task, graph, 0, seed=0)
+    relay.set_threshold(task, graph[0], th)
+    before = value_agent(5, 1, feature=1, scale=-100.0)  # the "V before the regression": the mirror image
+    out = relay.confusion_matrices(task, graph, 0, before.v, th, seed=1)
+    v_before = -relay.value(graph[0], th["start_obs"])
+    assert out["before"]["v_bar"] == relay.best_split(v_before, th["good"])  # its own threshold, from Alg. 3's labels
+    assert out["after"]["v_bar"] == graph[0].v_bar and out["before"]["v_bar"] != out["after"]["v_bar"]
+    ro = relay.rollout_node(task, graph, 0, task.sample_states(graph[0].mu, math.sqrt(1.5) * graph[0].sigma, 8,
+                                                               np.random.default_rng(1)), 1)
+    for name, v, v_bar in (("before", -relay.value(graph[0], ro.start_obs), out["before"]["v_bar"]),
+                           ("after", relay.value(graph[0], ro.start_obs), graph[0].v_bar)):
+        pred, ok = v > v_bar, ~ro.failed
+        assert out[name]["matrix"] == [[int(np.sum(pred & ok)), int(np.sum(pred & ~ok))],
+                                       [int(np.sum(~pred & ok)), int(np.sum(~pred & ~ok))]]
+    assert graph[0].agent.value(torch.zeros(1, 5)).item() == pytest.approx(  # V is given back afterwards
+        value_agent(5, 1, feature=1).value(torch.zeros(1, 5)).item())
 
 def test_cli_analyses_reject_bad_input_with_exit_code_2():
     for args, message in [(["compare", "cartpole", "--methods", "AUTO,FOO"], "unknown method"),
                           (["alpha", "cartpole", "--alphas", "x"], "comma-separated"),
                           (["compare", "hopper", "--methods", "MANUAL"], "no subtasks")]:
-        p = run_cli(*args)
+        p = run_script("baselines.py", *args)
         assert p.returncode == 2 and message in p.stderr and "Traceback" not in p.stderr, p.stderr
 
 
@@ -1095,7 +1180,7 @@ def test_a_node_without_progress_stops_after_patience_checks():
     node = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lines.append)
     assert node.samples == 128 * 3  # best at the first check, then 2 checks without a better one
     assert any("no better chain success for 2 checks" in l for l in lines)
-    task.patience = None  # without patience the node trains to its bar or its whole budget
+    task.schedule.patience = None  # without patience the node trains to its bar or its whole budget
     node = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
     assert node.samples == 128 * 10
 
@@ -1141,7 +1226,7 @@ def test_handover_regression_refits_the_parent_while_the_child_trains(tmp_path):
     before = [p.detach().clone() for p in graph[0].agent.v.parameters()]
     pi_before = [p.detach().clone() for p in graph[0].agent.pi.parameters()]
     outcomes = iter([False, False, True, True])  # node 1's checks: 0 % at update 2, 100 % at update 4 (kept)
-    task.check_success = lambda obs, failed: next(outcomes)
+    task.schedule.check_success = lambda obs, failed: next(outcomes)
     graph = relay.learn_relay_networks(task, tmp_path / "a", seed=0, resume=True, log=lambda *_: None)
     assert len(graph) == 2
     assert any((a != b).any() for a, b in zip(before, graph[0].agent.v.parameters()))  # V_0 was refitted ...
@@ -1202,7 +1287,7 @@ def test_alg1_keeps_the_best_graph_as_it_was_when_checked(tmp_path):
 def test_comparison_counts_every_node_alg1_trained_when_it_hands_out_fewer(tmp_path):
     task = small_task(keep_best=True, graph_patience=None, success_target=2.0, max_nodes=3, eval_episodes=2,
                       success=planned(False, False, True, True, False, False), check_success=lambda o, f: False)
-    auto, one = relay.compare(task, tmp_path, [6], every=10 ** 6, episodes=3, log=lambda *_: None,
+    auto, one = baselines.compare(task, tmp_path, [6], every=10 ** 6, episodes=3, log=lambda *_: None,
                               methods=("AUTO", "ONE"), write=False)
     handed, trained = relay.handed_out(task, tmp_path / "seed6" / "auto")
     assert (len(handed), len(trained)) == (2, 3)  # line-10 checks 0 %, 100 %, 0 %: 2 of 3 nodes handed out
@@ -1222,7 +1307,7 @@ def test_alg1_stops_when_the_last_nodes_made_the_graph_worse(tmp_path):
 
 def test_alpha_sweep_reuses_the_comparison_and_shares_its_root(comparison):
     task, out, table = comparison
-    rows = relay.alpha_sweep(task, out / "alpha", [0], [0.0, task.alpha], 128, 3, log=lambda *_: None,
+    rows = baselines.alpha_sweep(task, out / "alpha", [0], [0.0, task.alpha], 128, 3, log=lambda *_: None,
                              compare_out=out)
     by_alpha = {r["alpha"]: r for r in rows}
     assert by_alpha[task.alpha]["final_return"] == table["AUTO"]["final_return"][0]  # the same run
@@ -1234,7 +1319,7 @@ def test_alpha_sweep_reuses_the_comparison_and_shares_its_root(comparison):
 
 
 def test_handover_targets_bootstrap_where_a_non_parent_switch_cuts_the_parent():
-    task = relay._with(relay.cartpole_task(), switching="any")
+    task = relay.configured(relay.cartpole_task(), switching="any")
     graph = two_node_graph(task, 0.0)
     graph[1].agent = value_agent(5, 1, feature=1, scale=-100.0)
     graph[0].v_bar = float(relay.value(graph[0], task.obs_of_state(np.array([[0, 2.0, 0, 0]])).astype(np.float32))[0])
@@ -1277,9 +1362,9 @@ def test_kl_of_identical_gaussians_is_zero_and_triggers_a_merge_a_far_rho_does_n
              relay.Node(mu, sigma, 0, None, chain=0),
              relay.Node(-mu, sigma, None, None, chain=1)]
     j, kl = relay.nearest_node(task, graph, mu.copy(), sigma, chain=1)
-    assert (j, kl) == (1, 0.0) and kl < task.merge_epsilon
+    assert (j, kl) == (1, 0.0) and kl < task.alg2.merge_epsilon
     j, kl = relay.nearest_node(task, graph, np.array([0.0, -1.0, 0.0, 4.0]), sigma, chain=1)
-    assert kl > task.merge_epsilon  # far from every node of chain 0: no merge
+    assert kl > task.alg2.merge_epsilon  # far from every node of chain 0: no merge
     assert relay.nearest_node(task, graph, mu, sigma, chain=0) is None  # a chain never merges into itself
 
 
@@ -1323,7 +1408,7 @@ def test_a_merged_node_executes_through_either_parent():
     # by value: V_1 rises with sin(theta), V_3 falls with it, so each side takes its own edge
     assert [a[0] for a in ro.active] == [1, 3]
     assert set(ro.active[0]) == {1, 0} and set(ro.active[1]) == {3, 2}  # ... and ends at that edge's root
-    task.edge_choice = "random"
+    task.alg2.edge_choice = "random"
     ro = relay.execute(task, graph, np.repeat(starts[:1], 16, 0), seed=0)
     first = [int(a[0]) for a in ro.active]
     assert set(first) == {1, 3}  # either edge, by chance
@@ -1343,13 +1428,13 @@ def test_the_zone_start_rule_begins_at_the_shallowest_node_whose_zone_holds_the_
     obs = task.obs_of_state(starts).astype(np.float32)
     allowed = np.ones(3, bool)
     assert relay.start_nodes(task, graph, obs, allowed).tolist() == [2, 2]  # the paper: the highest V
-    task.start_rule = "zone"
+    task.alg2.start_rule = "zone"
     assert relay.start_nodes(task, graph, obs, allowed).tolist() == [0, 2]
     ro = relay.execute(task, graph, starts, seed=0)
     assert ro.active[0][0] == 0 and np.all(ro.active[1][:2] == 2)  # node 1's zone holds neither: no hand-over
     deep.v_bar = 1e9  # no zone holds the second start: the highest V
     assert relay.start_nodes(task, graph, obs, allowed).tolist() == [0, 2]
-    task.start_rule = "lowest"
+    task.alg2.start_rule = "lowest"
     with pytest.raises(relay.RelayError, match="start_rule"):
         relay.start_nodes(task, graph, obs, allowed)
 
@@ -1386,8 +1471,8 @@ def test_alg2_merges_the_second_chain_into_the_first_and_ends_it(tmp_path):
     assert [(n.chain, n.parent) for n in graph[:3]] == [(0, None), (0, 0), (1, None)]
     assert len(graph) == 4 and graph[3].chain == 1 and graph[3].parent == 2 and graph[3].edge_of in (0, 1)
     np.testing.assert_array_equal(graph[3].mu, graph[graph[3].edge_of].mu)  # it starts from N~'s rho
-    np.testing.assert_array_equal(graph[0].mu, task.chain_roots[0][0])
-    np.testing.assert_array_equal(graph[2].mu, task.chain_roots[1][0])
+    np.testing.assert_array_equal(graph[0].mu, task.alg2.roots[0][0])
+    np.testing.assert_array_equal(graph[2].mu, task.alg2.roots[1][0])
     apart = relay.learn_relay_networks(task, tmp_path / "apart", seed=0, chains=2, merge=False, log=lambda *_: None)
     assert [n.edge_of for n in apart] == [None] * 4 and [n.chain for n in apart] == [0, 0, 1, 1]
     for n, m in zip(graph[:3], apart[:3]):  # the same chains up to the merge
@@ -1420,7 +1505,7 @@ def test_cartpole_side_is_where_the_pole_was_last_caught_from():
 @pytest.mark.parametrize("name", ["hopper", "walker-push"])
 def test_robot_chain_roots_lean_back_then_forward_and_sample_valid_states(name):
     task = relay.TASKS[name]()
-    (mu0, sigma0), (mu1, _) = task.chain_roots
+    (mu0, sigma0), (mu1, _) = task.alg2.roots
     assert mu0[2] > task.mu_rho0[2] > mu1[2]  # torso pitch: back, then forward
     s = task.sample_states(mu0, sigma0, 16, np.random.default_rng(0))
     assert task.constraint(s).min() > -1e-9
@@ -1482,7 +1567,7 @@ def kept_child():
     relay.train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
     v_bar_trained = graph[0].v_bar
     outcomes = iter([True, False, True, True])  # the checks' episodes, in order: 50 % at update 2, 100 % at 4
-    task.check_success = lambda obs, failed: next(outcomes)
+    task.schedule.check_success = lambda obs, failed: next(outcomes)
     seen = {}
 
     def on_update(samples):
@@ -1528,7 +1613,7 @@ def test_nr_and_cl_spend_every_sample_auto_spent_when_alg1_hands_out_fewer_nodes
     relay.save_graph(task, trained, auto, 0)
     relay.save_graph(task, trained[:2], auto / "best", 0)  # Alg. 1 handed out 2 of its 3 nodes
     (auto / "result.json").write_text(json.dumps({"method": "AUTO", "seed": 0, "nodes": 2, "samples": 512}))
-    results = relay.compare(task, tmp_path, [0], every=10 ** 6, episodes=2, log=lambda *_: None,
+    results = baselines.compare(task, tmp_path, [0], every=10 ** 6, episodes=2, log=lambda *_: None,
                             methods=("AUTO", "ONE", "NR", "CL"), write=False)
     assert {r["method"]: r["samples"] for r in results} == {"AUTO": 512, "ONE": 512, "NR": 512, "CL": 512}
     assert [n.samples for n in relay.load_graph(task, tmp_path / "seed0" / "nr", 0)] == [128, 256, 128]
@@ -1563,13 +1648,10 @@ import relay
 from ppo import PPOConfig
 
 def tiny(**changes):
-    t = relay.cartpole_task()
-    t.name = "tiny"
-    t.ppo = PPOConfig(n_envs=2, n_steps=64, epochs=2, minibatch=64, hidden=(16, 16))
-    for k, v in dict(root_steps=256, node_steps=256, node_eval_every=2, node_eval_episodes=2, eval_episodes=4,
-                     threshold_samples=8, regression_episodes=2, max_nodes=2, **changes).items():
-        setattr(t, k, v)
-    return t
+    return relay.configured(relay.cartpole_task(), name="tiny", ppo=PPOConfig(n_envs=2, n_steps=64, epochs=2,
+                            minibatch=64, hidden=(16, 16)), root_steps=256, node_steps=256, node_eval_every=2,
+                            node_eval_episodes=2, eval_episodes=4, threshold_samples=8, regression_episodes=2,
+                            max_nodes=2, **changes)
 '''
 TINY_TASK = TINY_TASK_BASE + '''
 def task():
@@ -1641,9 +1723,10 @@ def test_the_readmes_bad_input_table_is_what_the_cli_does(monkeypatch, capsys):
     rows = readme_bad_input_rows()
     assert len(rows) >= 10
     monkeypatch.chdir(HERE)
+    mains = {"relay.py": relay.main, "experiments/baselines.py": baselines.main, "experiments/render.py": render.main}
     for command, message in rows:
         try:
-            code = relay.main(shlex.split(command)[2:])
+            code = mains[shlex.split(command)[1]](shlex.split(command)[2:])
         except SystemExit as e:  # argparse's own errors exit from inside main
             code = e.code
         assert code == 2, command
@@ -1655,9 +1738,9 @@ def test_the_readmes_bad_input_table_is_what_the_cli_does(monkeypatch, capsys):
 def test_the_readme_states_the_node_bars_the_tasks_use():
     text = (HERE / "README.md").read_text()
     bullet = text[text.index("**When is a node done?**"):].split("\n- ")[0]
-    default = relay.Task.__dataclass_fields__["node_success"].default
-    assert f"default {default}" in bullet and f"cartpole sets {relay.cartpole_task().node_success}" in bullet
-    assert {relay.TASKS[t]().node_success for t in ("hopper", "walker", "walker-push", "humanoid")} == {0.8}
+    default = relay.Schedule.__dataclass_fields__["node_success"].default
+    assert f"default {default}" in bullet and f"cartpole sets {relay.cartpole_task().schedule.node_success}" in bullet
+    assert {relay.TASKS[t]().schedule.node_success for t in ("hopper", "walker", "walker-push", "humanoid")} == {0.8}
     assert "the robots 0.8" in bullet
 
 

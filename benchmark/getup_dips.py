@@ -4,7 +4,7 @@ Evaluates a finished run's handed-out graph on the 100 evaluation starts that `-
 the summary use (seed + 7) and prints: the reported success (task.success: up once the torso
 stays inside the root's bounds for 0.2 s), the strict first-touch success (the first moment
 inside the bounds is "up"), the node checks'
-success (`relay.robot_recovered`: ends up and walking, falls before that allowed), the strict
+success (`envs.PlanarRobot.recovered_rule`: ends up and walking, falls before that allowed), the strict
 success with dips out of the root's bounds of at most 0.2 s after the torso first got in
 allowed, how many of the episodes that only the settle rule counts left the bounds before the
 root (node 0) was in control, and the first episodes' stretches down (d) and up (U) in seconds.
@@ -25,9 +25,9 @@ task = relay.TASKS["walker"]()
 graph, _ = relay.handed_out(task, run)
 ev = relay.evaluate(task, graph, seed + 7)
 cls, dt = envs.Walker2D, envs.Walker2D.dt
-ups = [relay.robot_up(cls, o) for o in ev.obs]
-strict = np.array([relay.robot_success(cls)(o, bool(f)) for o, f in zip(ev.obs, ev.failed)])
-recovered = np.array([task.check_success(o, bool(f)) for o, f in zip(ev.obs, ev.failed)])
+ups = [cls.up(o) for o in ev.obs]
+strict = np.array([cls.success_rule()(o, bool(f)) for o, f in zip(ev.obs, ev.failed)])
+recovered = np.array([task.schedule.check_success(o, bool(f)) for o, f in zip(ev.obs, ev.failed)])
 
 
 def stretches(up):  # [(up?, seconds)] of an episode's observations

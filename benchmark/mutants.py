@@ -1,11 +1,12 @@
 """Mutation check: does the test suite catch a wrong algorithm?
 
-Each mutant below is one named wrong version of a line of relay.py (the paper's claim it
-breaks, the line as it is, the line as the mutant has it). For every mutant the script copies
-the project into a temporary folder, applies the mutant there (the working tree is never
-touched), and runs pytest: first the tests of the claim (`-k` of the mutant), then, with
---full, the whole suite for a mutant those left alive. It prints a table, mutant -> the first
-test that failed, or SURVIVED, and writes benchmark/results/mutants.{csv,json}.
+Each mutant below is one named wrong version of a line of relay.py or of
+experiments/baselines.py (the paper's claim it breaks, the line as it is, the line as the
+mutant has it). For every mutant the script copies the project into a temporary folder,
+applies the mutant there (the working tree is never touched), and runs pytest: first the
+tests of the claim (`-k` of the mutant), then, with --full, the whole suite for a mutant
+those left alive. It prints a table, mutant -> the first test that failed, or SURVIVED,
+and writes benchmark/results/mutants.{csv,json}.
 
     python benchmark/mutants.py                 # every mutant, its claim's tests
     python benchmark/mutants.py --full          # and the whole suite for survivors
@@ -40,7 +41,7 @@ MUTANTS = [
     ("regression_no_bootstrap", "the extra value regression bootstraps a time-limit cut with V",
      "g = 0.0 if failed or handed else float(value(node, obs[-1:])[0])", "g = 0.0", "regression_targets"),
     ("alg3_sigma", "Alg. 3 line 3: starts from N(mu_k, 1.5 Sigma_k)",
-     "math.sqrt(1.5) * node.sigma, task.threshold_samples", "node.sigma, task.threshold_samples",
+     "math.sqrt(1.5) * node.sigma, task.schedule.threshold_samples", "node.sigma, task.schedule.threshold_samples",
      "compute_threshold or alg3"),
     ("alg1_rho_is_mu_rho", "Alg. 1 line 12: rho_{k+1}'s mean is Eq. 3's answer",
      "train_node_tries(task, graph, mu, task.sigma_node, k,", "train_node_tries(task, graph, task.mu_rho, "
@@ -66,8 +67,8 @@ MUTANTS = [
      "return first[np.argmax(np.stack([value(graph[k], obs) for k in first]), axis=0)]",
      "return first[np.argmin(np.stack([value(graph[k], obs) for k in first]), axis=0)]", "highest_value"),
     ("kl_log_sign", "Alg. 2: D_KL of two Gaussians", "- 1.0 - np.log(r)))", "- 1.0 + np.log(r)))", "kl"),
-    ("merge_eps_direction", "Alg. 2 line 16: merge when D_KL < epsilon", "near[1] < task.merge_epsilon",
-     "near[1] > task.merge_epsilon", "merge"),
+    ("merge_eps_direction", "Alg. 2 line 16: merge when D_KL < epsilon", "near[1] < task.alg2.merge_epsilon",
+     "near[1] > task.alg2.merge_epsilon", "merge"),
     ("merge_edge_from_rho", "Alg. 2: a merge edge starts from the rho of the node merged into",
      "train_node_tries(task, graph, graph[j].mu, graph[j].sigma, k,", "train_node_tries(task, graph, mu, "
      "task.sigma_node, k,", "merge"),
@@ -97,13 +98,18 @@ MUTANTS = [
 ]
 
 
+MUTATED = ["relay.py", "experiments/baselines.py"]  # the method, and the paper's baselines beside it
+
+
 def apply(root: Path, old: str, new: str) -> bool:
-    path = root / "relay.py"
-    text = path.read_text()
-    if text.count(old) < 1:
-        return False
-    path.write_text(text.replace(old, new, 1))
-    return True
+    """Replace the first `old` in the first of MUTATED that has it; False if none has."""
+    for name in MUTATED:
+        path = root / name
+        text = path.read_text()
+        if old in text:
+            path.write_text(text.replace(old, new, 1))
+            return True
+    return False
 
 
 def first_failure(output: str) -> str | None:

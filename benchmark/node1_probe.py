@@ -25,8 +25,9 @@ if any(k in ppo.PPOConfig.__dataclass_fields__ for k in changes):
     task.ppo = dataclasses.replace(task.ppo, **{k: (int(v) if k in ("n_steps", "epochs", "minibatch") else v)
                                               for k, v in changes.items() if k in ppo.PPOConfig.__dataclass_fields__})
 for k, v in changes.items():
-    if hasattr(task, k) and k not in ppo.PPOConfig.__dataclass_fields__:
-        setattr(task, k, type(getattr(task, k))(v))
+    for group in (task, task.schedule):
+        if k in group.__dataclass_fields__ and k not in ppo.PPOConfig.__dataclass_fields__:
+            setattr(group, k, type(getattr(group, k))(v))
 graph = relay.load_graph(task, src / "best", seed)[:1]
 g = json.loads((src / "graph.json").read_text())
 n1 = g["nodes"][1]
@@ -48,7 +49,7 @@ def rollout(self):
                      float(torch.exp(self.agent.log_std.detach()).mean()), float(self.agent.ret_std))
     return batch, fin
 ppo.PPO.rollout = rollout
-task.node_eval_every = 10 ** 6
+task.schedule.node_eval_every = 10 ** 6
 def on_update(samples):
     n, h, L, early, std, rs = rollout.stats
     print(f"{variant} samples {samples:7d} ended {n:3d} handed {h:3d} ({100*h/max(n,1):5.1f}%) "

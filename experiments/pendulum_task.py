@@ -27,4 +27,4 @@ task = relay.Task(
     state_low=np.array([-4.0, -8.0]), state_high=np.array([4.0, 8.0]),  # box for Eq. 3 and for sampled starts
     angles=(0,),                                                        # theta = pi and -pi are one state
     success=lambda obs, failed: bool(np.all(obs[-20:, 0] > 0.95)),      # upright for the last 20 steps
-    root_steps=100_000, node_steps=200_000)
+    schedule=relay.Schedule(root_steps=100_000, node_steps=200_000))    # PPO samples: the root, each later node

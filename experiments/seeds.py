@@ -429,7 +429,7 @@ def main(argv=None) -> int:
             seeds = seeds if seeds is not None else found_seeds(out)
         else:
             failed = sweep(spec, seeds, out, extra, args.workers, args.ray)
-        md = write_tables(out, seeds, task.name, task.success_target, prefixes)
+        md = write_tables(out, seeds, task.name, task.schedule.success_target, prefixes)
         if md is None and (args.table_only or not failed):
             raise SweepError(f"no finished seed in {out} (no seedN/summary.json) to tabulate")
         if md is not None:
