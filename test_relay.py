@@ -52,11 +52,27 @@ def value_agent(obs_dim, act_dim, feature: int, scale: float = 100.0) -> Agent:
     return a
 
 
-def small_task(**changes) -> relay.Task:
+def short_cartpole(limit: int):
+    """The cartpole env with a time limit of `limit` steps (the task's is 400, 8 s): the same
+    physics, shorter episodes, so that tests that train run in seconds."""
+    return lambda **kw: gym.make("RelayCartpoleSwingUp-v0", disable_env_checker=True, max_episode_steps=limit, **kw)
+
+
+def small_task(limit: int = 100, **changes) -> relay.Task:
     tiny = dict(ppo=PPOConfig(n_envs=2, n_steps=64, epochs=2, minibatch=64, hidden=(16, 16)), root_steps=256,
                 node_steps=256, node_eval_every=2, node_eval_episodes=2, eval_episodes=4, threshold_samples=8,
-                regression_episodes=2, max_nodes=2, keep_best=False)  # the paper's Alg. 1; keep_best has its own tests
+                regression_episodes=2, max_nodes=2, keep_best=False,  # the paper's Alg. 1; keep_best has its own tests
+                make_env=short_cartpole(limit))
     return relay.configured(relay.cartpole_task(), **{**tiny, **changes})
+
+
+def in_process(main, args, capsys) -> tuple[int, str]:
+    """(exit code, stderr) of a CLI's main(args) run in this process (argparse errors exit)."""
+    try:
+        code = main(list(args))
+    except SystemExit as e:
+        code = e.code
+    return code, capsys.readouterr().err
 
 
 def run_cli(*args, cwd=HERE):
@@ -181,7 +197,7 @@ def test_threshold_ties_go_to_the_conservative_split():
 
 
 def test_compute_threshold_labels_by_mean_return_of_unfailed_rollouts():
-    task = small_task(threshold_samples=12)
+    task = small_task(limit=400, threshold_samples=12)
     agent = value_agent(5, 1, feature=1)  # V increases with cos(theta)
     graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, agent, t0=True)]
     info = relay.compute_threshold(task, graph, 0, seed=1)
@@ -200,7 +216,7 @@ def test_compute_threshold_labels_by_mean_return_of_unfailed_rollouts():
 def test_alg3_r_bar_is_the_mean_return_of_the_rollouts_that_did_not_fail():
     # a child (no T_0) doing nothing under a hanging pole: a start with |x_dot| > 0.25 m/s rolls
     # the cart off the 2 m half-track within the 8 s (a failure), a slower one does not
-    task = small_task(threshold_samples=16)
+    task = small_task(limit=400, threshold_samples=16)
     parent = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), v_bar=math.inf, t0=True)
     child = relay.Node(np.array([0.0, math.pi, 0.0, 0.0]), np.array([0.0, 0.0, 0.3, 0.0]), 0,
                        value_agent(5, 1, feature=3))
@@ -252,6 +268,15 @@ def test_eq3_differentiates_through_a_real_value_network():
     assert abs(mu[1]) == pytest.approx(0.5, abs=1e-3)  # V depends only on cos(theta): |theta| = 0.5 boundary
     assert info["objective_end"] < info["objective_start"]
 
+
+
+def test_the_trust_region_leaves_states_far_from_the_nodes_data_out_of_its_zone():
+    task = relay.cartpole_task()
+    node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), v_bar=-1e9)  # V > V-bar anywhere
+    node.agent.obs_rms.mean[:], node.agent.obs_rms.var[:] = 0.0, 1.0  # it saw each entry as N(0, 1)
+    obs = task.obs_of_state(np.array([[0, 0.1, 0, 3.9], [0, 0.1, 0, 4.1]])).astype(np.float32)  # theta_dot 3.9, 4.1 std
+    assert task.trust_z == 4.0 and relay.in_zone(task, node, obs)[0].tolist() == [True, False]
+    assert relay.in_zone(relay.configured(task, trust_z=5.0), node, obs)[0].tolist() == [True, True]
 
 def test_eq3_stays_inside_the_zones_trust_region():
     # V rises with the cart position x only, so from an upright root's data it also rates the
@@ -352,6 +377,15 @@ def test_regression_targets_bootstrap_a_time_limit_cut_with_v_but_not_a_failure_
     np.testing.assert_allclose(X, np.concatenate([o[:-1] for o in obs]))
     np.testing.assert_allclose(Y[:2], [1 + gamma * (2 + gamma * v_end), 2 + gamma * v_end], rtol=1e-6)  # cut: + V
     np.testing.assert_allclose(Y[2:], [1 + gamma * 2, 2, 1 + gamma * 2, 2], rtol=1e-6)  # failed, handed: no V
+
+
+def test_a_root_rollout_ended_by_t0_is_a_failure_not_a_handover():
+    task = relay.cartpole_task()
+    graph = two_node_graph(task, 0.0)  # node 0: the root, trained under T_0 (the pole below horizontal)
+    ro = relay.rollout_node(task, graph, 0, np.array([[0, 1.4, 0, 6.0]]), 0)  # falling past horizontal
+    assert ro.failed[0] and not ro.handed[0] and ro.lengths[0] < 50 and ro.obs[0][-1, 1] < 0  # T_0 ended it
+    graph[0].t0 = False  # the ONE baseline: no T_0, so the same start runs on
+    assert relay.rollout_node(task, graph, 0, np.array([[0, 1.4, 0, 6.0]]), 0).lengths[0] > ro.lengths[0]
 
 def test_ppo_pays_the_hook_bonus_only_when_the_hook_ends_the_episode():
     task = relay.cartpole_task()
@@ -575,10 +609,15 @@ def test_corrupt_or_mismatched_checkpoint_is_a_one_line_error(tmp_path):
     (["cartpole", "--episodes", "0"], "--episodes must be >= 1"),
     (["cartpole", "--evaluate", "/nonexistent/run"], "does not exist"),
 ])
-def test_cli_rejects_bad_input_with_exit_code_2(args, message):
-    p = run_cli(*args)
-    assert p.returncode == 2
-    assert message in p.stderr and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
+def test_cli_rejects_bad_input_with_exit_code_2(args, message, capsys):
+    code, err = in_process(relay.main, args, capsys)
+    assert code == 2
+    assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_the_command_line_itself_exits_2_with_one_line_on_bad_input():
+    p = run_cli("nonsense")  # the real `python relay.py`, as a user types it
+    assert p.returncode == 2 and "unknown task" in p.stderr and len(p.stderr.strip().splitlines()) == 1
 
 
 def test_cli_evaluate_reports_a_corrupt_run_folder_in_one_line(tmp_path):
@@ -1017,10 +1056,14 @@ def run_script(script, *args):
 
 
 
-@pytest.mark.parametrize("script", ["baselines.py", "render.py", "seeds.py"])
-def test_every_experiment_script_says_how_to_run_it(script):
-    p = run_script(script, "--help")
-    assert p.returncode == 0 and "usage" in (p.stdout + p.stderr).lower() and "Traceback" not in p.stderr, p.stderr
+def test_every_experiment_script_says_how_to_run_it(capsys):
+    import seeds
+    for main in (baselines.main, render.main, seeds.parse_args):  # (seeds.main also installs a SIGTERM handler)
+        try:
+            code = main(["--help"])
+        except SystemExit as e:  # argparse's --help
+            code = e.code
+        assert code == 0 and "usage" in capsys.readouterr().out.lower(), main.__module__
 
 def test_render_script_draws_the_graph_with_the_node_in_control(tmp_path):
     pytest.importorskip("pygame")
@@ -1148,12 +1191,12 @@ def test_confusion_matrices_before_use_the_value_net_from_before_the_regression(
     assert graph[0].agent.value(torch.zeros(1, 5)).item() == pytest.approx(  # V is given back afterwards
         value_agent(5, 1, feature=1).value(torch.zeros(1, 5)).item())
 
-def test_cli_analyses_reject_bad_input_with_exit_code_2():
+def test_cli_analyses_reject_bad_input_with_exit_code_2(capsys):
     for args, message in [(["compare", "cartpole", "--methods", "AUTO,FOO"], "unknown method"),
                           (["alpha", "cartpole", "--alphas", "x"], "comma-separated"),
                           (["compare", "hopper", "--methods", "MANUAL"], "no subtasks")]:
-        p = run_script("baselines.py", *args)
-        assert p.returncode == 2 and message in p.stderr and "Traceback" not in p.stderr, p.stderr
+        code, err = in_process(baselines.main, args, capsys)
+        assert code == 2 and message in err and "Traceback" not in err, err
 
 
 def test_a_node_that_spends_its_budget_keeps_its_best_evaluated_policy():
@@ -1367,6 +1410,16 @@ def test_kl_of_identical_gaussians_is_zero_and_triggers_a_merge_a_far_rho_does_n
     assert kl > task.alg2.merge_epsilon  # far from every node of chain 0: no merge
     assert relay.nearest_node(task, graph, mu, sigma, chain=0) is None  # a chain never merges into itself
 
+
+
+def test_kl_is_the_closed_form_for_gaussians_of_different_widths_with_angles_wrapped():
+    task = relay.cartpole_task()  # theta (entry 1) is an angle
+    mu0, s0 = np.array([0.1, math.pi - 0.1, 0.0, 1.0]), np.array([0.3, 0.8, 0.5, 1.5])
+    mu1, s1 = np.array([-0.2, -math.pi + 0.1, 0.5, 0.0]), np.array([0.6, 0.4, 0.5, 3.0])
+    d = np.array([0.3, -0.2, -0.5, 1.0])  # mu0 - mu1, theta wrapped: pi - 0.1 is 0.2 from -pi + 0.1
+    expected = float(torch.distributions.kl_divergence(torch.distributions.Normal(torch.tensor(d), torch.tensor(s0)),
+                                                       torch.distributions.Normal(torch.zeros(4), torch.tensor(s1))).sum())
+    assert relay.kl_gaussians(task, mu0, s0, mu1, s1) == pytest.approx(expected, rel=1e-9)
 
 def test_kl_is_finite_on_robot_states_whose_x_entry_has_no_spread():
     # the robots' rho_k fix x and y (std 0); found by `hopper --chains 2`, where every D_KL was NaN and
@@ -1644,14 +1697,16 @@ def test_library_training_runs_torch_on_one_thread_as_the_cli_does(tmp_path):
 # ------------------------------------------------------------------ CLI: bad input is one line, exit 2, nothing lost
 TINY_TASK_BASE = '''
 from pathlib import Path
+import gymnasium as gym
 import relay
 from ppo import PPOConfig
 
-def tiny(**changes):
+def tiny(**changes):  # 2 s episodes (the cartpole's are 8 s), tiny budgets
     return relay.configured(relay.cartpole_task(), name="tiny", ppo=PPOConfig(n_envs=2, n_steps=64, epochs=2,
                             minibatch=64, hidden=(16, 16)), root_steps=256, node_steps=256, node_eval_every=2,
                             node_eval_episodes=2, eval_episodes=4, threshold_samples=8, regression_episodes=2,
-                            max_nodes=2, **changes)
+                            max_nodes=2, make_env=lambda **kw: gym.make("RelayCartpoleSwingUp-v0",
+                            disable_env_checker=True, max_episode_steps=100, **kw), **changes)
 '''
 TINY_TASK = TINY_TASK_BASE + '''
 def task():
