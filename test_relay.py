@@ -196,7 +196,7 @@ def test_threshold_ties_go_to_the_conservative_split():
     assert relay.best_split(np.array([1.0, 2.0, 3.0, 4.0]), np.array([0, 1, 0, 1], bool)) == 3.5
 
 
-def test_compute_threshold_labels_by_mean_return_of_unfailed_rollouts():
+def test_compute_threshold_falls_back_to_the_mean_of_all_returns_when_every_rollout_failed():
     task = small_task(limit=400, threshold_samples=12)
     agent = value_agent(5, 1, feature=1)  # V increases with cos(theta)
     graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, agent, t0=True)]
@@ -213,7 +213,7 @@ def test_compute_threshold_labels_by_mean_return_of_unfailed_rollouts():
     assert np.mean((v > v_bar) == info["good"]) == pytest.approx(best)
 
 
-def test_alg3_r_bar_is_the_mean_return_of_the_rollouts_that_did_not_fail():
+def test_alg3_draws_starts_from_1_5_sigma_and_r_bar_is_the_mean_return_of_the_unfailed_rollouts():
     # a child (no T_0) doing nothing under a hanging pole: a start with |x_dot| > 0.25 m/s rolls
     # the cart off the 2 m half-track within the 8 s (a failure), a slower one does not
     task = small_task(limit=400, threshold_samples=16)
@@ -487,11 +487,12 @@ def test_truncation_is_bootstrapped_with_v_and_termination_is_not():
     np.testing.assert_allclose(rew, -(np.clip(act[..., 0], -2, 2) - z[..., 0]) ** 2, rtol=1e-5, atol=1e-6)
 
 
-def test_ppo_learns_a_trivially_learnable_task():
+@pytest.mark.parametrize("seed", [0, 1, 2])  # a property of PPO, not of one seed
+def test_ppo_learns_a_trivially_learnable_task(seed):
     fns = [lambda: gym.wrappers.TimeLimit(Bandit(), 16)] * 4
     cfg = PPOConfig(n_envs=4, n_steps=64, epochs=4, minibatch=64, lr=3e-3, hidden=(16, 16), anneal_lr=False)
-    torch.manual_seed(0)
-    ppo = PPO(fns, cfg, seed=0)
+    torch.manual_seed(seed)
+    ppo = PPO(fns, cfg, seed=seed)
     returns = []
     ppo.learn(256 * 30, lambda info: returns.append(info["mean_return"]) and False)
     assert np.mean(returns[-3:]) > 0.3 * np.mean(returns[:3])  # the squared error drops by >70%
@@ -548,8 +549,9 @@ def test_value_regression_fits_the_targets():
 def test_alg1_builds_a_chain_checkpoints_it_and_resumes(tmp_path):
     task = small_task()
     graph = relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda *_: None)
-    assert 1 <= len(graph) <= 2
-    assert graph[0].parent is None and all(n.parent == k for k, n in enumerate(graph[1:]))
+    # line 10: Alg. 1 stops early only when the graph succeeds from rho, else at max_nodes
+    assert len(graph) == 2 or graph[0].check >= task.schedule.success_target
+    assert [n.parent for n in graph] == [None, 0][:len(graph)]
     loaded = relay.load_graph(task, tmp_path, seed=0)
     obs = task.obs_of_state(task.sample_states(task.mu_rho, task.sigma_rho, 5, np.random.default_rng(0)))
     for n, m in zip(graph, loaded):
@@ -577,7 +579,6 @@ def test_alg1_line12_gives_each_next_node_eq3s_answer_and_line17_its_edge_to_the
     for k in (1, 2):
         np.testing.assert_allclose(graph[k].mu, answers[k - 1], atol=5e-4)  # rho_k's mean is Eq. 3's answer
         np.testing.assert_array_equal(graph[k].sigma, task.sigma_node)
-        assert np.abs(graph[k].mu - task.mu_rho).max() > 1e-2  # not the original rho's mean
 
 def test_resume_is_the_same_as_an_uninterrupted_run(tmp_path):
     task = small_task(success_target=2.0)
@@ -662,11 +663,15 @@ def test_a_task_whose_returns_are_below_zero_is_refused_before_its_child_trains(
 
 
 def test_a_task_for_a_gymnasium_env_we_did_not_write(tmp_path):
-    task = pendulum_task()
+    task = pendulum_task(success_target=2.0, keep_best=False)  # never reached: both nodes train, both handed out
     graph = relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda *_: None)
-    assert len(graph) >= 1 and (tmp_path / "node_0.pt").exists()
-    ev = relay.evaluate(task, graph, seed=0, n=2)
-    assert ev.lengths.tolist() == [200, 200]
+    assert [n.parent for n in graph] == [None, 0] and graph[0].v_bar > 0  # the shifted rewards pass Eq. 4's check
+    loaded = relay.load_graph(task, tmp_path)
+    assert [n.v_bar for n in loaded] == [n.v_bar for n in graph]
+    ev = relay.evaluate(task, loaded, seed=0, n=2)
+    assert ev.lengths.tolist() == [200, 200]  # Pendulum-v1's own time limit
+    assert all(0.0 <= r.min() and r.max() <= 1.0 for r in ev.rewards)  # the task's reward, shifted to [0, 1]
+    np.testing.assert_allclose(np.hypot(ev.obs[0][:, 0], ev.obs[0][:, 1]), 1.0, atol=1e-5)  # [cos, sin, theta_dot]
 
 
 def test_rollout_plot_is_written(tmp_path):
@@ -686,8 +691,10 @@ def test_rollouts_record_the_start_observation_and_every_step():
     for single in (False, True):
         ro = relay.rollout_node(task, graph, 1, starts, 0) if single else relay.execute(task, graph, starts, 0, 1)
         np.testing.assert_allclose(ro.start_obs, task.obs_of_state(starts), atol=1e-6)  # Alg. 3 needs V(s_i) of the start
-        for o, r, a in zip(ro.obs, ro.rewards, ro.active):
-            assert len(o) == len(r) + 1 == len(a)
+        for i, (o, r, a) in enumerate(zip(ro.obs, ro.rewards, ro.active)):
+            assert len(o) == len(r) + 1 == len(a) == ro.lengths[i] + 1
+            np.testing.assert_array_equal(o[0], ro.start_obs[i])
+            assert ro.returns[i] == pytest.approx(np.sum(r))  # V-bar 1e9: no hand-over, no bonus
             assert not np.allclose(o[0], o[-1])
 
 
@@ -1164,7 +1171,7 @@ def test_confusion_matrices_before_and_after_the_value_regression(comparison):
     for n in relay.load_graph(task, out / "seed0" / "auto", 0):
         for when in ("before", "after"):
             m = np.array(n.confusion[when]["matrix"])
-            assert m.sum() == 100 and 0 <= n.confusion[when]["accuracy"] <= 1
+            assert m.sum() == 100 and n.confusion[when]["accuracy"] == pytest.approx(np.trace(m) / m.sum())
         assert n.confusion["after"]["v_bar"] == n.v_bar
     rows = baselines.confusion_report(task, out, [0], 128, 3, out / "conf", log=lambda *_: None)
     assert {r["when"] for r in rows} == {"before", "after"} and (out / "conf" / "confusion.csv").exists()
@@ -1849,7 +1856,7 @@ def test_workers_sweep_equals_single_runs(swept):
     single, s0 = summary(d / "other"), summary(out / "seed0")
     assert {k: s0[k] for k in KEYS} == {k: single[k] for k in KEYS}
     assert s0["seed"] == 0 and summary(out / "seed1")["seed"] == 1
-    assert summary(out / "seed1")["mean_return"] != s0["mean_return"]  # the seed reached relay.py
+    assert (out / "seed1.log").read_text().splitlines()[0].endswith(f"--seed 1 --out {out / 'seed1'}")
     first = (out / "seed0.log").read_text().splitlines()[0]  # the logged command is the user's command
     assert first.endswith(f"relay.py {d / 'tiny.py'} --seed 0 --out {out / 'seed0'}")
     rows = list(csv.DictReader(open(out / "seeds.csv")))

@@ -125,7 +125,7 @@ def run_tests(root: Path, k: str | None, timeout: int) -> tuple[str | None, str]
     """(the first failing test or None, the pytest exit status as a word)."""
     cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-rfE", "-p", "no:cacheprovider", "test_relay.py"]
     if k:
-        cmd += ["-k", k]
+        cmd += ["-k", k, "-n", "0"]  # a claim's few tests: in one process, the first failure first
     try:
         p = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:

@@ -247,7 +247,9 @@ def run_ray(jobs: list[tuple], address: str, workers: int):
         refs = {task.remote(j[1], j[2], str(REPO)): j for j in jobs}
         pending = list(refs)
         while pending:
-            done, pending = ray.wait(pending, num_returns=1)
+            done, pending = ray.wait(pending, num_returns=1, timeout=1.0)  # short waits: Ctrl-C is seen at once
+            if not done:
+                continue
             try:
                 rc = ray.get(done[0])
             except Exception as e:  # e.g. a worker node without the repository at this path
