@@ -822,7 +822,7 @@ def test_robot_is_deterministic_and_root_termination_is_an_option(env_id, cls):
 def test_walker_push_start_moves_backwards():
     env = gym.make("RelayWalker2D-v0")
     obs, _ = env.reset(seed=0, options={"start": "pushed"})
-    assert obs[8] == pytest.approx(-1.0, abs=0.01)  # x_dot of the torso
+    assert envs.Walker2D.push_speed < 0 and obs[8] == pytest.approx(envs.Walker2D.push_speed, abs=0.01)  # torso x_dot
     x0 = env.unwrapped.state[0]
     for _ in range(10):
         env.step(np.zeros(6, np.float32))
@@ -1525,17 +1525,23 @@ def test_save_load_keeps_chains_and_merge_edges(tmp_path):
 
 
 def test_alg2_merges_the_second_chain_into_the_first_and_ends_it(tmp_path):
-    task = small_task(success_target=2.0, merge_epsilon=1e9)  # every proposal is "close": merge at once
-    graph = relay.learn_relay_networks(task, tmp_path / "merge", seed=0, chains=2, log=lambda *_: None)
-    # chain 0: root 0 <- node 1 (max_nodes 2); chain 1: root 2, then Eq. 3's proposal merges into node 0 or 1
-    assert [(n.chain, n.parent) for n in graph[:3]] == [(0, None), (0, 0), (1, None)]
-    assert len(graph) == 4 and graph[3].chain == 1 and graph[3].parent == 2 and graph[3].edge_of in (0, 1)
-    np.testing.assert_array_equal(graph[3].mu, graph[graph[3].edge_of].mu)  # it starts from N~'s rho
+    task = small_task(success_target=2.0, merge_epsilon=1e9, max_nodes=3)  # every proposal is "close": merge at once
+    lines = []
+    graph = relay.learn_relay_networks(task, tmp_path / "merge", seed=0, chains=2, log=lines.append)
+    # chain 0: root 0 <- 1 <- 2 (max_nodes 3); chain 1: root 3, then Eq. 3's first proposal is within
+    # epsilon of a chain-0 node N~ (line 16): one edge from rho_N~ to node 3 (lines 17-19), and the chain
+    # ends there (line 20), one node short of max_nodes
+    assert [(n.chain, n.parent) for n in graph[:4]] == [(0, None), (0, 0), (0, 1), (1, None)]
+    assert len(graph) == 5 and graph[4].chain == 1 and graph[4].parent == 3
+    proposal = json.loads(re.search(r"mu_rho_4 = (\[[^\]]*\])", [l for l in lines if l.startswith("Eq. 3 ")][-1]).group(1))
+    kl = [relay.kl_gaussians(task, graph[j].mu, graph[j].sigma, np.array(proposal), task.sigma_node) for j in range(3)]
+    assert graph[4].edge_of == int(np.argmin(kl))  # N~ is the nearest node of D in KL
+    np.testing.assert_array_equal(graph[4].mu, graph[graph[4].edge_of].mu)  # it starts from N~'s rho
     np.testing.assert_array_equal(graph[0].mu, task.alg2.roots[0][0])
-    np.testing.assert_array_equal(graph[2].mu, task.alg2.roots[1][0])
+    np.testing.assert_array_equal(graph[3].mu, task.alg2.roots[1][0])
     apart = relay.learn_relay_networks(task, tmp_path / "apart", seed=0, chains=2, merge=False, log=lambda *_: None)
-    assert [n.edge_of for n in apart] == [None] * 4 and [n.chain for n in apart] == [0, 0, 1, 1]
-    for n, m in zip(graph[:3], apart[:3]):  # the same chains up to the merge
+    assert [n.edge_of for n in apart] == [None] * 6 and [n.chain for n in apart] == [0, 0, 0, 1, 1, 1]
+    for n, m in zip(graph[:4], apart[:4]):  # the same chains up to the merge
         assert n.v_bar == m.v_bar
     with pytest.raises(relay.RelayError, match="without merging"):
         relay.learn_relay_networks(task, tmp_path / "apart", seed=0, chains=2, resume=True, log=lambda *_: None)
@@ -1966,6 +1972,24 @@ def test_ray_equals_workers(swept, tmp_path):
         a, b = summary(tmp_path / "ray" / f"seed{s}"), summary(d / "sweep" / f"seed{s}")
         assert {k: a[k] for k in KEYS} == {k: b[k] for k in KEYS}
     assert (tmp_path / "ray" / "seeds.csv").exists() and "seed 1 finished:" in r.stdout
+
+
+def test_baselines_run_their_seeds_as_parallel_jobs_with_the_numbers_of_one_after_another(tmp_path):
+    file = tmp_path / "tiny_cmp.py"
+    file.write_text(TINY_TASK_BASE + "\ndef task():\n    t = tiny(success_target=2.0)\n    return t\n")
+    opts = ["--seeds", "2", "--methods", "AUTO,ONE", "--every", "128", "--episodes", "3"]
+    assert baselines.main(["compare", str(file), *opts, "--out", str(tmp_path / "serial")]) == 0
+    r = subprocess.run([sys.executable, str(HERE / "experiments" / "baselines.py"), "compare", str(file), *opts,
+                        "--out", str(tmp_path / "jobs"), "--workers", "2"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    for s in (0, 1):  # each seed was its own job: the same command for that seed alone
+        assert (tmp_path / "jobs" / f"seed{s}.log").read_text().splitlines()[0].endswith(
+            f"--seeds 1 --first-seed {s} --out {tmp_path / 'jobs'}")
+        for m in ("auto", "one"):
+            a, b = (json.loads((tmp_path / d / f"seed{s}" / m / "result.json").read_text()) for d in ("serial", "jobs"))
+            assert {k: v for k, v in a.items() if k != "seconds"} == {k: v for k, v in b.items() if k != "seconds"}
+    assert [l for l in (tmp_path / "jobs" / "curves.csv").read_text().splitlines()] == \
+        (tmp_path / "serial" / "curves.csv").read_text().splitlines()  # then tabulated as one command
 
 
 def test_table_only_trains_nothing(swept, tmp_path):

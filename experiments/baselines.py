@@ -5,12 +5,15 @@ and CL, testing curves, the alpha and size sweeps, the confusion matrices.
     python experiments/baselines.py alpha TASK [--seeds N] [--alphas 0,1,10,30,100]
     python experiments/baselines.py size TASK [--seeds N] [--fractions 0.5,1,1.5]
     python experiments/baselines.py confusion TASK [--seeds N]
+    ... [--workers N | --ray [ADDRESS]]     seeds as parallel jobs (experiments/seeds.py's runner)
 
 ONE: one PPO policy on the original task with AUTO's samples and as many hidden neurons as
 AUTO's graph. NR: AUTO's rho_k and budgets, no relay bonus, no hand-over, executed by the
 "max" rule. CL: one policy trained on AUTO's rho_0 .. rho_K in order. Every method spends
 the samples of every node AUTO trained. Finished runs are reused: an interrupted command
-continues where it stopped.
+continues where it stopped. With --workers N (or --ray) each seed is one job, the same command
+with --seeds 1 --first-seed S, run by experiments/seeds.py's runner; the command then tabulates
+the finished seeds as it would have after running them one by one.
 """
 from __future__ import annotations
 
@@ -377,6 +380,33 @@ def confusion_report(task: Task, compare_out: Path, seeds: list[int], every: int
     return rows
 
 
+def run_seed_jobs(argv: list[str], args, seeds: list[int], out: Path) -> list[int]:
+    """--workers N / --ray: the command once per seed (--seeds 1 --first-seed S, its log in
+    out/seedS.log) as local processes or Ray tasks; the seeds whose job failed."""
+    import seeds as runner  # experiments/seeds.py: the same runner as the seed sweeps
+    own = {"--seeds", "--first-seed", "--out", "--workers", "--ray"}
+    keep, skip = [], False
+    for a in argv:  # the user's options, less the ones each job sets itself
+        if skip and not a.startswith("-"):
+            skip = False
+            continue
+        skip = a in own
+        if not skip and a.split("=")[0] not in own:
+            keep.append(a)
+    keep[1] = runner.absolute_task(keep[1], TASKS)  # the jobs run in the repository root
+    jobs = [(s, [sys.executable, str(Path(__file__).resolve()), *keep, "--seeds", "1", "--first-seed", str(s),
+                 "--out", str(out.resolve())], str(out.resolve() / f"seed{s}.log")) for s in seeds]
+    out.mkdir(parents=True, exist_ok=True)
+    jobs_run = (runner.run_local(jobs, min(args.workers, len(jobs))) if args.ray is None
+                else runner.run_ray(jobs, args.ray, args.workers))
+    failed = []
+    with runner.contextlib.closing(jobs_run) as results:
+        for (s, _, log), rc in results:
+            print(f"seed {s}: " + ("done" if rc == 0 else f"FAILED ({rc}): {runner.last_line(Path(log))}"), flush=True)
+            failed += [] if rc == 0 else [s]
+    return failed
+
+
 def _list_of(kind):
     def parse(text):
         try:
@@ -411,6 +441,10 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--alphas", type=_list_of(float), default=[0, 1, 10, 30, 100])
     if argv[0] == "size":
         p.add_argument("--fractions", type=_list_of(float), default=[0.5, 1.0, 1.5])
+    p.add_argument("--workers", type=_count("--workers"), default=1, help="seeds at once, each a job (default 1: "
+                   "one after another in this process)")
+    p.add_argument("--ray", nargs="?", const="", metavar="ADDRESS", help="the seeds as Ray tasks (a local instance, "
+                   "or the cluster at ADDRESS), as experiments/seeds.py --ray")
     args = p.parse_args(argv[1:])
     torch.set_num_threads(1)
     try:
@@ -423,6 +457,12 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or Path("runs") / f"{argv[0]}-{task.name}"
     compare_out = Path("runs") / f"compare-{task.name}" if argv[0] != "compare" else out
     try:
+        if (args.workers > 1 or args.ray is not None) and len(seeds) > 1:
+            failed = run_seed_jobs(argv, args, seeds, out)
+            if failed:
+                print(f"baselines.py: seed(s) {failed} failed (logs in {out}); run the same command to retry them",
+                      file=sys.stderr)
+                return 1
         if argv[0] == "compare":
             bad = [m for m in args.methods if m.upper() not in METHODS]
             if bad:
