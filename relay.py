@@ -65,9 +65,7 @@ class RelayError(Exception):
     """A user-facing error: printed as one line, exit code 2."""
 
 
-# ---------------------------------------------------------------------------------------
-# Task: the MDP {S, A, r, T, rho, P} and the user's choices (rho_0, alpha, budgets)
-# ---------------------------------------------------------------------------------------
+# ---- Task: the MDP {S, A, r, T, rho, P} and the user's choices (rho_0, alpha, budgets) ---
 def reset_to_state(env: gym.Env, state: np.ndarray, seed: int | None = None):
     """Install `state` in `env` at reset (the interface of envs.py); returns the observation."""
     return env.reset(seed=seed, options={"state": state})[0]
@@ -179,9 +177,7 @@ def configured(task: Task, **changes) -> Task:
     return dataclasses.replace(task, **changes, **{g: dataclasses.replace(groups[g], **c) for g, c in inner.items() if c})
 
 
-# ---------------------------------------------------------------------------------------
-# The graph Gamma: nodes N_k = {rho_k} and their edges {pi_k, V_k, V-bar_k} to the parent
-# ---------------------------------------------------------------------------------------
+# ---- The graph Gamma: nodes N_k = {rho_k} and their edges {pi_k, V_k, V-bar_k} to the parent ---
 @dataclass
 class Node:
     mu: np.ndarray  # mean of rho_k
@@ -249,9 +245,7 @@ def depth(graph: list[Node], k: int) -> int:
     return n
 
 
-# ---------------------------------------------------------------------------------------
-# Alg. 3 ComputeThreshold, with the classifier an exhaustive 1-D split (a decision stump)
-# ---------------------------------------------------------------------------------------
+# ---- Alg. 3 ComputeThreshold, with the classifier an exhaustive 1-D split (a decision stump) ---
 def best_split(v: np.ndarray, good: np.ndarray) -> float:
     """Threshold V-bar maximising the accuracy of "V > V-bar" as a predictor of `good`.
 
@@ -304,9 +298,7 @@ def set_threshold(task: Task, node: Node, th: dict) -> None:
     node.alg3 = th
 
 
-# ---------------------------------------------------------------------------------------
-# Eq. 3: mu_rho_k = argmin_s V_{k-1}(s) + w ||s - mu_rho||^2  s.t. V_{k-1}(s) >= V-bar, C(s) >= 0
-# ---------------------------------------------------------------------------------------
+# ---- Eq. 3: mu_rho_k = argmin_s V_{k-1}(s) + w ||s - mu_rho||^2  s.t. V_{k-1}(s) >= V-bar, C(s) >= 0 ---
 def appendix_d_w(v_good: np.ndarray, mu_k: np.ndarray, mu_rho: np.ndarray, difference=np.subtract) -> float:
     """Appendix D: w makes w ||s - mu_rho||^2 as large as V on successful states near rho_k.
 
@@ -410,10 +402,10 @@ def solve_eq3(task: Task, node: Node) -> tuple[np.ndarray, dict]:
     `eq3_starts`, under the task's C(s) and state box.
 
     Eq. 3's "V_k(s) >= V-bar_k" stands for "s is in node k's zone", so the answer must also
-    pass the zone's trust test (`trust_constraint`): V_k is only known where pi_k has been, and a walker root trained standing rated lying flat (11.9 std from
-    its data) at V-bar_0, where its zone never holds a state. We solve with C(s) first and
-    again with the trust test added only when that answer fails it: a constraint the argmin
-    already meets leaves it where it is."""
+    pass the zone's trust test (`trust_constraint`): V_k is only known where pi_k has been, and
+    a root trained standing can rate lying flat, far from its data, above V-bar_0. We solve
+    with C(s) first and again with the trust test added only when that answer fails it: a
+    constraint the argmin already meets leaves it where it is."""
     solve = functools.partial(next_mu_rho, value_of_state(task, node), node.v_bar, eq3_starts(task, node),
                               task.mu_rho, node.w, bounds=list(zip(task.state_low, task.state_high)),
                               difference=task.difference)
@@ -427,9 +419,7 @@ def solve_eq3(task: Task, node: Node) -> tuple[np.ndarray, dict]:
     return mu, info
 
 
-# ---------------------------------------------------------------------------------------
-# Eq. 4: relay objective. T_{k+1} = T + (V_k(s) > V-bar_k); bonus alpha * V_k(s_tf) on hand-over
-# ---------------------------------------------------------------------------------------
+# ---- Eq. 4: relay objective. T_{k+1} = T + (V_k(s) > V-bar_k); bonus alpha * V_k(s_tf) on hand-over ---
 def relay_hook(task: Task, graph: list[Node], k: int):
     """The PPO step hook of node k: next observations (B, obs_dim) -> (terminate, bonus).
 
@@ -466,9 +456,7 @@ def require_positive_bonus(parent: Node) -> None:
                          "reward is >= 0 (e.g. gymnasium.wrappers.TransformReward) and train again")
 
 
-# ---------------------------------------------------------------------------------------
-# PolicySearch (Alg. 1 lines 5, 14), the additional value regression, ComputeThreshold (6, 15)
-# ---------------------------------------------------------------------------------------
+# ---- PolicySearch (Alg. 1 lines 5, 14), the additional value regression, ComputeThreshold (6, 15) ---
 class StartFrom(gym.Wrapper):
     """Starts every episode from a state drawn from N(mu, diag(sigma^2)) (a node's rho_k)."""
 
@@ -816,9 +804,7 @@ def train_node_tries(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.nd
     return node
 
 
-# ---------------------------------------------------------------------------------------
-# Alg. 1 LearnRelayNetworks, and MANUAL mode
-# ---------------------------------------------------------------------------------------
+# ---- Alg. 1 LearnRelayNetworks, and MANUAL mode ----------------------------------------
 class Training:
     """What Alg. 1, Alg. 2 and MANUAL share: the graph Gamma so far, its run folder, the seed,
     the log and what watches the training (a testing curve)."""
@@ -979,9 +965,7 @@ def learn_manual(run: Training, max_nodes: int) -> list[Node]:
     return graph
 
 
-# ---------------------------------------------------------------------------------------
-# Alg. 2 LearnMultiRelayNetworks (Appendix A): chains, merged when D_KL < epsilon
-# ---------------------------------------------------------------------------------------
+# ---- Alg. 2 LearnMultiRelayNetworks (Appendix A): chains, merged when D_KL < epsilon ---
 def learn_multi_relay_networks(run: Training, chains: int, max_nodes: int) -> list[Node]:
     """Alg. 2 LearnMultiRelayNetworks (Appendix A): `chains` chains, chain i grown by Alg. 1 from
     its own root task.alg2.roots[i]; when Eq. 3 proposes a rho_{k+1} within D_KL < epsilon of
@@ -1082,9 +1066,7 @@ def chain_summary(task: Task, graph: list[Node], ev_seed: int, n: int | None = N
     return rows
 
 
-# ---------------------------------------------------------------------------------------
-# Applying relay networks: batched rollouts, one env per episode, one torch call per node
-# ---------------------------------------------------------------------------------------
+# ---- Applying relay networks: batched rollouts, one env per episode, one torch call per node ---
 @dataclass
 class Rollouts:
     returns: np.ndarray  # (B,) undiscounted sum of env rewards
@@ -1311,9 +1293,7 @@ def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray,
     return active
 
 
-# ---------------------------------------------------------------------------------------
-# Checkpoints: graph.json (nodes, edges, thresholds) + node_k.pt (pi_k, V_k)
-# ---------------------------------------------------------------------------------------
+# ---- Checkpoints: graph.json (nodes, edges, thresholds) + node_k.pt (pi_k, V_k) --------
 def save_graph(task: Task, graph: list[Node], out: Path, seed: int, name: str = "graph.json",
                mode: str = "auto", merge: bool | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
@@ -1402,9 +1382,7 @@ def handed_out(task: Task, out: Path) -> tuple[list[Node], list[Node]]:
     return trained, trained
 
 
-# ---------------------------------------------------------------------------------------
-# CLI
-# ---------------------------------------------------------------------------------------
+# ---- CLI -------------------------------------------------------------------------------
 def episode_measures(task: Task, ro: Rollouts) -> dict:
     """Means over the rollouts of the task's per-episode measures (Task.measures), as mean_NAME."""
     return {f"mean_{k}": float(np.mean([fn(o) for o in ro.obs])) for k, fn in task.measures.items()}
@@ -1611,9 +1589,7 @@ def train_folder(task: Task, out: Path, args) -> int:
 
 
 
-# ---------------------------------------------------------------------------------------
-# Tasks, as data: cartpole swing-up (Appendix B.1), planar robots (B.2-B.4), humanoid (B.5)
-# ---------------------------------------------------------------------------------------
+# ---- Tasks, as data: cartpole swing-up (Appendix B.1), planar robots (B.2-B.4), humanoid (B.5) ---
 def cartpole_success(obs: np.ndarray, failed: bool) -> bool:
     """Still on the track at the time limit, pole within ~18 deg of upright for the last 1 s."""
     return (not failed) and len(obs) > 50 and bool(np.all(obs[-50:, 1] > 0.95))
