@@ -1805,9 +1805,9 @@ def test_the_readmes_bad_input_table_is_what_the_cli_does(monkeypatch, capsys):
 
 def test_the_readme_states_the_node_bars_the_tasks_use():
     text = (HERE / "README.md").read_text()
-    bullet = text[text.index("**When is a node done?**"):].split("\n- ")[0]
+    bullet = text[text.index("**A node is done**"):].split("\n- ")[0]
     default = relay.Schedule.__dataclass_fields__["node_success"].default
-    assert f"default {default}" in bullet and f"cartpole sets {relay.cartpole_task().schedule.node_success}" in bullet
+    assert f"default {default}" in bullet and f"cartpole {relay.cartpole_task().schedule.node_success}" in bullet
     assert {relay.TASKS[t]().schedule.node_success for t in ("hopper", "walker", "walker-push", "humanoid")} == {0.8}
     assert "the robots 0.8" in bullet
 
