@@ -1106,6 +1106,7 @@ def comparison(tmp_path_factory):
     return task, out, table
 
 
+@pytest.mark.xdist_group("comparison")  # one module fixture, built once on one worker
 def test_every_baseline_trains_and_records_a_testing_curve(comparison):
     task, out, table = comparison
     assert list(table) == list(baselines.METHODS)
@@ -1123,6 +1124,7 @@ def test_every_baseline_trains_and_records_a_testing_curve(comparison):
     assert json.loads((out / "summary.json").read_text())["MANUAL"]["nodes"] == [3]  # the listed subtasks
 
 
+@pytest.mark.xdist_group("comparison")  # one module fixture, built once on one worker
 def test_one_has_as_many_hidden_neurons_as_the_whole_graph(comparison):
     task, out, table = comparison
     auto = relay.load_graph(task, out / "seed0" / "auto", 0)
@@ -1131,6 +1133,7 @@ def test_one_has_as_many_hidden_neurons_as_the_whole_graph(comparison):
     assert baselines.one_hidden(relay.cartpole_task(), [auto[0]] * 3, 1.5) == (288, 288)  # 3 nodes of 64, 150 %
 
 
+@pytest.mark.xdist_group("comparison")  # one module fixture, built once on one worker
 def test_nr_pays_no_bonus_never_hands_over_and_runs_the_highest_value(comparison):
     task, out, _ = comparison
     auto = relay.load_graph(task, out / "seed0" / "auto", 0)
@@ -1166,6 +1169,7 @@ def test_cl_is_one_policy_warm_started_through_the_stages(tmp_path):
     assert [m.tolist() for m in mus] == [n.mu.tolist() for n in auto]  # rho_0, ..., rho_K in that order
 
 
+@pytest.mark.xdist_group("comparison")  # one module fixture, built once on one worker
 def test_confusion_matrices_before_and_after_the_value_regression(comparison):
     task, out, _ = comparison
     for n in relay.load_graph(task, out / "seed0" / "auto", 0):
@@ -1355,6 +1359,7 @@ def test_alg1_stops_when_the_last_nodes_made_the_graph_worse(tmp_path):
     assert any("below its best check" in l for l in lines)
 
 
+@pytest.mark.xdist_group("comparison")  # one module fixture, built once on one worker
 def test_alpha_sweep_reuses_the_comparison_and_shares_its_root(comparison):
     task, out, table = comparison
     rows = baselines.alpha_sweep(task, out / "alpha", [0], [0.0, task.alpha], 128, 3, log=lambda *_: None,
@@ -1854,6 +1859,7 @@ def swept(tmp_path_factory):
     return d, r
 
 
+@pytest.mark.xdist_group("swept")  # one module fixture, built once on one worker
 def test_workers_sweep_equals_single_runs(swept):
     d, r = swept
     out = d / "sweep"
@@ -1878,6 +1884,7 @@ def test_workers_sweep_equals_single_runs(swept):
     assert "task tiny: 2 seed(s) run" in md and "success target 95%" in md
 
 
+@pytest.mark.xdist_group("swept")  # one module fixture, built once on one worker
 def test_resume_skips_finished_and_resumes_interrupted(swept, tmp_path):
     d, _ = swept
     out = tmp_path / "sweep"
@@ -1903,6 +1910,7 @@ def test_resume_skips_finished_and_resumes_interrupted(swept, tmp_path):
     assert row["wall_from"] == "node_seconds" and float(row["wall_s"]) == s1["node_seconds"]
 
 
+@pytest.mark.xdist_group("swept")  # one module fixture, built once on one worker
 def test_failed_seeds_are_reported_and_the_sweep_goes_on(swept, tmp_path):
     d, _ = swept
     out = tmp_path / "sweep"
@@ -1922,6 +1930,7 @@ def test_failed_seeds_are_reported_and_the_sweep_goes_on(swept, tmp_path):
     assert "no result for seed(s) 1, 2" in md
 
 
+@pytest.mark.xdist_group("swept")  # one module fixture, built once on one worker
 def test_ctrl_c_stops_the_children(swept, tmp_path):
     d, _ = swept
     out = tmp_path / "sweep"
@@ -1963,6 +1972,7 @@ def test_ray_missing_is_one_line(tmp_path):
     assert r.returncode == 2 and r.stderr.strip() == 'seeds.py: error: --ray needs ray: pip install -e ".[cluster]"'
 
 
+@pytest.mark.xdist_group("swept")  # one module fixture, built once on one worker
 def test_ray_equals_workers(swept, tmp_path):
     pytest.importorskip("ray")
     d, _ = swept
@@ -1992,6 +2002,7 @@ def test_baselines_run_their_seeds_as_parallel_jobs_with_the_numbers_of_one_afte
         (tmp_path / "serial" / "curves.csv").read_text().splitlines()  # then tabulated as one command
 
 
+@pytest.mark.xdist_group("swept")  # one module fixture, built once on one worker
 def test_table_only_trains_nothing(swept, tmp_path):
     d, _ = swept
     out = tmp_path / "sweep"
