@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import time
@@ -398,7 +399,7 @@ def run_seed_jobs(argv: list[str], args, seeds: list[int], out: Path) -> list[in
                  "--out", str(out.resolve())], str(out.resolve() / f"seed{s}.log")) for s in seeds]
     out.mkdir(parents=True, exist_ok=True)
     jobs_run = (runner.run_local(jobs, min(args.workers, len(jobs))) if args.ray is None
-                else runner.run_ray(jobs, args.ray, args.workers))
+                else runner.run_ray(jobs, args.ray, args.workers or os.cpu_count() or 1))
     failed = []
     with runner.contextlib.closing(jobs_run) as results:
         for (s, _, log), rc in results:
@@ -441,8 +442,8 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--alphas", type=_list_of(float), default=[0, 1, 10, 30, 100])
     if argv[0] == "size":
         p.add_argument("--fractions", type=_list_of(float), default=[0.5, 1.0, 1.5])
-    p.add_argument("--workers", type=_count("--workers"), default=1, help="seeds at once, each a job (default 1: "
-                   "one after another in this process)")
+    p.add_argument("--workers", type=_count("--workers"), help="seeds at once, each a job (default: one after "
+                   "another in this process; with --ray, the number of CPUs)")
     p.add_argument("--ray", nargs="?", const="", metavar="ADDRESS", help="the seeds as Ray tasks (a local instance, "
                    "or the cluster at ADDRESS), as experiments/seeds.py --ray")
     args = p.parse_args(argv[1:])
@@ -457,7 +458,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or Path("runs") / f"{argv[0]}-{task.name}"
     compare_out = Path("runs") / f"compare-{task.name}" if argv[0] != "compare" else out
     try:
-        if (args.workers > 1 or args.ray is not None) and len(seeds) > 1:
+        if ((args.workers or 1) > 1 or args.ray is not None) and len(seeds) > 1:
             failed = run_seed_jobs(argv, args, seeds, out)
             if failed:
                 print(f"baselines.py: seed(s) {failed} failed (logs in {out}); run the same command to retry them",
