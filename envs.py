@@ -494,35 +494,18 @@ class PlanarRobot(PygameView, gym.Env):
         return float((ends - starts).max(initial=0) * cls.dt)
 
     @classmethod
-    def success_rule(cls, min_distance: float = 1.0, settle: float = 0.0):
+    def success_rule(cls, min_distance: float = 1.0):
         """(obs, failed) -> bool, the getting-up and push tasks' success: the torso gets up, never
         leaves the bounds again (it does not fall), the episode runs to the time limit, and the
-        torso moves at least `min_distance` m forward from the moment it was up. `settle` (s): that
-        moment is the start of the first stretch up that lasts `settle` s (or to the end), so a
-        get-up's swing through the bounds for less is not yet up and not a fall (0: first touch)."""
-        n_settle = int(round(settle / cls.dt))
-
+        torso moves at least `min_distance` m forward from the moment it was first up."""
         def success(obs: np.ndarray, failed: bool) -> bool:
             up = cls.up(obs)
-            starts, ends = up_stretches(up)
-            settled = starts[(ends - starts >= n_settle) | (ends == len(up))]
-            if failed or not len(settled):
+            starts = up_stretches(up)[0]
+            if failed or not len(starts):
                 return False
-            i = int(settled[0])  # the moment it was up
+            i = int(starts[0])  # the moment it was up
             return bool(up[i:].all()) and cls.forward_distance(obs[i:]) >= min_distance
         return success
-
-    @classmethod
-    def recovered_rule(cls, min_distance: float = 1.0):
-        """(obs, failed) -> bool: the episode ends up, up since it last got up, and `min_distance`
-        m forward in that last stretch; unlike `success_rule` a fall before it is allowed (a
-        child from an upright rho_k may fall, get up and walk)."""
-        def recovered(obs: np.ndarray, failed: bool) -> bool:
-            up = cls.up(obs)
-            if failed or not up[-1]:
-                return False
-            return cls.forward_distance(obs[int(up_stretches(up)[0][-1]):]) >= min_distance
-        return recovered
 
     _supine_cache: dict = {}
 

@@ -2,7 +2,6 @@
 
 Tiny budgets, seeded, no wall-clock asserts. Run: pytest
 """
-import copy
 import csv
 import json
 import math
@@ -26,6 +25,7 @@ import envs
 import relay
 sys.path.insert(0, str(Path(__file__).parent / "experiments"))
 import baselines  # noqa: E402  (the paper's experiments, beside the method)
+import chains  # noqa: E402
 import render  # noqa: E402
 from ppo import PPO, Agent, NonFiniteError, PPOConfig, clip_grad_norm, fit_value, gae
 
@@ -61,7 +61,7 @@ def short_cartpole(limit: int):
 def small_task(limit: int = 100, **changes) -> relay.Task:
     tiny = dict(ppo=PPOConfig(n_envs=2, n_steps=64, epochs=2, minibatch=64, hidden=(16, 16)), root_steps=256,
                 node_steps=256, node_eval_every=2, node_eval_episodes=2, eval_episodes=4, threshold_samples=8,
-                regression_episodes=2, max_nodes=2, keep_best=False,  # the paper's Alg. 1; keep_best has its own tests
+                regression_episodes=2, max_nodes=2,
                 make_env=short_cartpole(limit))
     return relay.configured(relay.cartpole_task(), **{**tiny, **changes})
 
@@ -157,7 +157,7 @@ def test_rgb_array_render():
 
 def test_same_seed_same_rollouts():
     task = relay.cartpole_task()
-    graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, Agent(5, 1, (8, 8)), t0=True)]
+    graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, Agent(5, 1, (8, 8)))]
     a = relay.evaluate(task, graph, seed=5, n=3)
     b = relay.evaluate(task, graph, seed=5, n=3)
     for x, y in zip(a.obs, b.obs):
@@ -199,7 +199,7 @@ def test_threshold_ties_go_to_the_conservative_split():
 def test_compute_threshold_falls_back_to_the_mean_of_all_returns_when_every_rollout_failed():
     task = small_task(limit=400, threshold_samples=12)
     agent = value_agent(5, 1, feature=1)  # V increases with cos(theta)
-    graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, agent, t0=True)]
+    graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, agent)]
     info = relay.compute_threshold(task, graph, 0, seed=1)
     relay.set_threshold(task, graph[0], info)
     v, v_bar = relay.value(graph[0], info["start_obs"]), graph[0].v_bar
@@ -217,7 +217,7 @@ def test_alg3_draws_starts_from_1_5_sigma_and_r_bar_is_the_mean_return_of_the_un
     # a child (no T_0) doing nothing under a hanging pole: a start with |x_dot| > 0.25 m/s rolls
     # the cart off the 2 m half-track within the 8 s (a failure), a slower one does not
     task = small_task(limit=400, threshold_samples=16)
-    parent = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), v_bar=math.inf, t0=True)
+    parent = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), v_bar=math.inf)
     child = relay.Node(np.array([0.0, math.pi, 0.0, 0.0]), np.array([0.0, 0.0, 0.3, 0.0]), 0,
                        value_agent(5, 1, feature=3))
     graph = [parent, child]
@@ -260,7 +260,7 @@ def test_eq3_multistart_keeps_the_best_feasible_answer():
 
 def test_eq3_differentiates_through_a_real_value_network():
     task = relay.cartpole_task()
-    node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), t0=True)
+    node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1))
     V = relay.value_of_state(task, node)
     v_bar = float(V(torch.tensor([0.0, 0.5, 0.0, 0.0], dtype=torch.float64)).detach())
     mu, info = relay.next_mu_rho(V, v_bar, np.zeros(4), task.mu_rho, w=1.0, constraint=task.constraint,
@@ -284,7 +284,7 @@ def test_eq3_stays_inside_the_zones_trust_region():
     # from what the node trained on, outside the zone of in_zone. solve_eq3 re-solves with the
     # trust test and stops where cos(theta) = 1 - trust_z * std = 0.6.
     task = relay.cartpole_task()
-    node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=0), t0=True, w=1.0)
+    node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=0), w=1.0)
     node.agent.obs_rms.mean[1], node.agent.obs_rms.var[1] = 1.0, 0.1 ** 2  # the root saw cos(theta) = 1 +- 0.1
     V = relay.value_of_state(task, node)
     node.v_bar = float(V(torch.tensor([-0.3, math.pi, 0.0, 0.0], dtype=torch.float64)).detach())
@@ -310,7 +310,7 @@ def test_appendix_d_w_balances_the_two_terms():
 
 # ------------------------------------------------------------------ Eq. 4 relay objective
 def two_node_graph(task, v_bar):
-    parent = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), v_bar=v_bar, t0=True)
+    parent = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), v_bar=v_bar)
     torch.manual_seed(1)
     child = relay.Node(task.mu_rho, task.sigma_node, 0, Agent(5, 1, (8, 8), init_log_std=0.0))
     return [parent, child]
@@ -335,8 +335,7 @@ def test_root_hook_ends_on_t0_with_no_bonus():
     obs = task.obs_of_state(np.array([[0, 0.1, 0, 0], [0, 2.0, 0, 0]])).astype(np.float32)
     end, bonus = relay.relay_hook(task, graph, 0)(obs)
     assert end.tolist() == [False, True] and np.all(bonus == 0)
-    graph[0].t0 = False  # the ONE baseline trains without T_0
-    end, _ = relay.relay_hook(task, graph, 0)(obs)
+    end, _ = relay.relay_hook(relay.configured(task, root_termination=None), graph, 0)(obs)  # ONE: no T_0
     assert not end.any()
 
 
@@ -365,12 +364,11 @@ def test_eq4_the_rollouts_return_adds_the_bonus_alpha_v_parent_discounted_at_the
 
 def test_regression_targets_bootstrap_a_time_limit_cut_with_v_but_not_a_failure_or_a_handover():
     task = relay.cartpole_task()
-    node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), t0=True)
+    node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1))
     obs = [task.obs_of_state(np.array([[0, th, 0, 0] for th in (0.3, 0.2, 0.1)])).astype(np.float32)] * 3
     rewards = [np.array([1.0, 2.0])] * 3
     ro = relay.Rollouts(np.zeros(3), np.zeros(3), np.array([False, True, False]), np.array([False, False, True]),
-                        task.success, np.full(3, 2), np.stack([o[0] for o in obs]), obs, [np.zeros(3, int)] * 3,
-                        rewards)
+                        task.success, obs, [np.zeros(3, int)] * 3, rewards, np.zeros((3, 4)))
     X, Y = relay.regression_targets(task, node, ro)
     gamma, v_end = task.ppo.gamma, float(relay.value(node, obs[0][-1:])[0])
     assert v_end > 1.0  # a bootstrap that is missing shows
@@ -383,9 +381,9 @@ def test_a_root_rollout_ended_by_t0_is_a_failure_not_a_handover():
     task = relay.cartpole_task()
     graph = two_node_graph(task, 0.0)  # node 0: the root, trained under T_0 (the pole below horizontal)
     ro = relay.rollout_node(task, graph, 0, np.array([[0, 1.4, 0, 6.0]]), 0)  # falling past horizontal
-    assert ro.failed[0] and not ro.handed[0] and ro.lengths[0] < 50 and ro.obs[0][-1, 1] < 0  # T_0 ended it
-    graph[0].t0 = False  # the ONE baseline: no T_0, so the same start runs on
-    assert relay.rollout_node(task, graph, 0, np.array([[0, 1.4, 0, 6.0]]), 0).lengths[0] > ro.lengths[0]
+    assert ro.failed[0] and not ro.handed[0] and len(ro.rewards[0]) < 50 and ro.obs[0][-1, 1] < 0  # T_0 ended it
+    one = relay.configured(task, root_termination=None)  # the ONE baseline: no T_0, so the same start runs on
+    assert len(relay.rollout_node(one, graph, 0, np.array([[0, 1.4, 0, 6.0]]), 0).rewards[0]) > len(ro.rewards[0])
 
 def test_ppo_pays_the_hook_bonus_only_when_the_hook_ends_the_episode():
     task = relay.cartpole_task()
@@ -591,7 +589,7 @@ def test_resume_is_the_same_as_an_uninterrupted_run(tmp_path):
 
 def test_corrupt_or_mismatched_checkpoint_is_a_one_line_error(tmp_path):
     task = small_task()
-    relay.save_graph(task, [relay.Node(task.mu_rho0, task.sigma_rho0, None, Agent(5, 1, (8, 8)), 1.0, t0=True)],
+    relay.save_graph(task, [relay.Node(task.mu_rho0, task.sigma_rho0, None, Agent(5, 1, (8, 8)), 1.0)],
                      tmp_path, seed=0)
     with pytest.raises(relay.RelayError, match="--seed 0"):
         relay.load_graph(task, tmp_path, seed=1)
@@ -630,7 +628,7 @@ def test_cli_evaluate_reports_a_corrupt_run_folder_in_one_line(tmp_path):
 def test_cli_evaluate_reproduces_its_numbers(tmp_path):
     task = relay.cartpole_task()
     torch.manual_seed(0)
-    relay.save_graph(task, [relay.Node(task.mu_rho0, task.sigma_rho0, None, Agent(5, 1, (8, 8)), 1.0, t0=True)],
+    relay.save_graph(task, [relay.Node(task.mu_rho0, task.sigma_rho0, None, Agent(5, 1, (8, 8)), 1.0)],
                      tmp_path, seed=0)
     a = run_cli("cartpole", "--evaluate", str(tmp_path), "--episodes", "3")
     b = run_cli("cartpole", "--evaluate", str(tmp_path), "--episodes", "3")
@@ -663,13 +661,13 @@ def test_a_task_whose_returns_are_below_zero_is_refused_before_its_child_trains(
 
 
 def test_a_task_for_a_gymnasium_env_we_did_not_write(tmp_path):
-    task = pendulum_task(success_target=2.0, keep_best=False)  # never reached: both nodes train, both handed out
+    task = pendulum_task(success_target=2.0)  # never reached: both nodes train, both handed out
     graph = relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda *_: None)
     assert [n.parent for n in graph] == [None, 0] and graph[0].v_bar > 0  # the shifted rewards pass Eq. 4's check
     loaded = relay.load_graph(task, tmp_path)
     assert [n.v_bar for n in loaded] == [n.v_bar for n in graph]
     ev = relay.evaluate(task, loaded, seed=0, n=2)
-    assert ev.lengths.tolist() == [200, 200]  # Pendulum-v1's own time limit
+    assert [len(r) for r in ev.rewards] == [200, 200]  # Pendulum-v1's own time limit
     assert all(0.0 <= r.min() and r.max() <= 1.0 for r in ev.rewards)  # the task's reward, shifted to [0, 1]
     np.testing.assert_allclose(np.hypot(ev.obs[0][:, 0], ev.obs[0][:, 1]), 1.0, atol=1e-5)  # [cos, sin, theta_dot]
 
@@ -692,7 +690,7 @@ def test_rollouts_record_the_start_observation_and_every_step():
         ro = relay.rollout_node(task, graph, 1, starts, 0) if single else relay.execute(task, graph, starts, 0, 1)
         np.testing.assert_allclose(ro.start_obs, task.obs_of_state(starts), atol=1e-6)  # Alg. 3 needs V(s_i) of the start
         for i, (o, r, a) in enumerate(zip(ro.obs, ro.rewards, ro.active)):
-            assert len(o) == len(r) + 1 == len(a) == ro.lengths[i] + 1
+            assert len(o) == len(r) + 1 == len(a) == len(ro.rewards[i]) + 1
             np.testing.assert_array_equal(o[0], ro.start_obs[i])
             assert ro.returns[i] == pytest.approx(np.sum(r))  # V-bar 1e9: no hand-over, no bonus
             assert not np.allclose(o[0], o[-1])
@@ -958,8 +956,7 @@ def test_a_state_that_ends_the_roots_episode_is_outside_its_zone():
     assert zone.tolist() == [True, False]  # ... but below horizontal T_0 would end the root's episode
     handed, bonus = relay.relay_hook(task, graph, 1)(obs)
     assert handed.tolist() == [True, False] and bonus[1] == 0
-    graph[0].t0 = False  # a root trained without T_0 (ONE) has no such states
-    assert relay.in_zone(task, graph[0], obs)[0].all()
+    assert relay.in_zone(relay.configured(task, root_termination=None), graph[0], obs)[0].all()  # ONE: no T_0
 
 
 @pytest.mark.parametrize("env_id, cls", ROBOTS[:2])
@@ -1004,57 +1001,32 @@ def test_robot_success_needs_getting_up_not_falling_and_moving_forward():
     assert task.measures["time_up"](passes) == pytest.approx(501 * dt)
 
 
-def test_a_nodes_check_may_allow_a_fall_before_the_robot_gets_up_and_walks():
+def test_a_get_up_succeeds_only_if_the_torso_stays_up_from_the_first_time_it_is_up():
     cls = envs.Walker2D
-    strict, recovered = cls.success_rule(), cls.recovered_rule()
-    T, i_xdot = 1001, len(cls.links) + 1
-    obs = np.zeros((T, 17))
-    obs[:, 0], obs[:, i_xdot] = 1.2, 1.0  # a start already up (a lean), upright all along at 1 m/s
-    assert strict(obs, False) and recovered(obs, False) and not recovered(obs, True)
-    falls_gets_up = obs.copy()
-    falls_gets_up[100:500, 0] = 0.2  # falls at 0.8 s, lies, is up again from 4 s on and walks 4 m
-    assert not strict(falls_gets_up, False) and recovered(falls_gets_up, False)
-    stays_down = obs.copy()
-    stays_down[100:, 0] = 0.2
-    assert not strict(stays_down, False) and not recovered(stays_down, False)
-    up_late = falls_gets_up.copy()
-    up_late[:900, 0] = 0.2  # up only for the last 0.8 s: 0.8 m
-    assert not recovered(up_late, False)
-    assert relay.TASKS["walker"]().schedule.check_success is not None and relay.TASKS["hopper"]().schedule.check_success is None
-
-
-def test_a_get_up_is_up_once_the_torso_stays_in_the_bounds_for_settle_seconds():
-    cls = envs.Walker2D
-    strict, settled = cls.success_rule(), cls.success_rule(settle=0.2)
-    T, i_xdot, n = 1001, len(cls.links) + 1, round(0.2 / cls.dt)
+    success, T, i_xdot = cls.success_rule(), 1001, len(cls.links) + 1
     lying = np.zeros((T, 17))
     lying[:, 0], lying[:, i_xdot] = 0.2, 1.0
     up_for_good = lying.copy()
     up_for_good[300:, 0] = 1.2  # gets up at 2.4 s and walks 5.6 m
-    assert strict(up_for_good, False) and settled(up_for_good, False) and not settled(up_for_good, True)
+    assert success(up_for_good, False) and not success(up_for_good, True) and not success(lying, False)
     swing = up_for_good.copy()
-    swing[200:200 + n - 1, 0] = 1.2  # the swing passes through the bounds for just under 0.2 s first
-    assert not strict(swing, False) and settled(swing, False)
-    tilted = up_for_good.copy()
-    tilted[250:300, 0], tilted[260:270, 1] = 1.2, 1.3  # or is high, then pitched beyond the bound briefly
-    assert not strict(tilted, False) and settled(tilted, False)
-    stood_fell = up_for_good.copy()
-    stood_fell[200:200 + n, 0] = 1.2  # stood 0.2 s, fell, got up again: a fall
-    assert not strict(stood_fell, False) and not settled(stood_fell, False)
-    assert not settled(lying, False)
-    assert relay.TASKS["walker"]().success(swing, False) and not relay.TASKS["walker-push"]().success(swing, False)
+    swing[200:210, 0] = 1.2  # through the bounds for 0.08 s first, then down again: a fall
+    assert not success(swing, False)
+    up_late = lying.copy()
+    up_late[900:, 0] = 1.2  # up only for the last 0.8 s: 0.8 m forward
+    assert not success(up_late, False)
 
 
-def test_a_nodes_checks_use_the_tasks_check_success():
-    # task.success never holds: without check_success the node trains to its budget; with a
-    # check that always holds it is done after two checks (its bar, twice in a row)
+def test_a_nodes_checks_judge_by_the_tasks_success():
+    # a success that never holds: the node trains to its budget; one that always holds: it is done
+    # after two checks (its bar, twice in a row)
     samples = {}
-    for check in (None, lambda obs, failed: True):
-        task = small_task(success=lambda obs, failed: False, check_success=check, node_eval_every=1,
-                          root_steps=128 * 6, node_success=0.5)
-        samples[check is None] = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0,
-                                                  log=lambda *_: None).samples
-    assert samples[True] == 128 * 6 and samples[False] == 128 * 2
+    for holds in (False, True):
+        task = small_task(success=lambda obs, failed, holds=holds: holds, node_eval_every=1, root_steps=128 * 6,
+                          node_success=0.5)
+        node = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
+        samples[holds] = (node.samples, node.done)
+    assert samples == {False: (128 * 6, False), True: (128 * 2, True)}
 
 
 def run_script(script, *args):
@@ -1065,7 +1037,7 @@ def run_script(script, *args):
 
 def test_every_experiment_script_says_how_to_run_it(capsys):
     import seeds
-    for main in (baselines.main, render.main, seeds.parse_args):  # (seeds.main also installs a SIGTERM handler)
+    for main in (baselines.main, render.main, chains.main, seeds.parse_args):  # (seeds.main also installs a SIGTERM handler)
         try:
             code = main(["--help"])
         except SystemExit as e:  # argparse's --help
@@ -1138,11 +1110,11 @@ def test_nr_pays_no_bonus_never_hands_over_and_runs_the_highest_value(comparison
     task, out, _ = comparison
     auto = relay.load_graph(task, out / "seed0" / "auto", 0)
     nr = relay.load_graph(task, out / "seed0" / "nr", 0)
-    assert [n.parent for n in nr] == [None, None] and [n.t0 for n in nr] == [True, False]
+    assert [n.parent for n in nr] == [None, None]
     assert [n.samples for n in nr] == [n.samples for n in auto]
     np.testing.assert_array_equal(nr[1].mu, auto[1].mu)  # AUTO's rho_k
     obs = task.obs_of_state(task.sample_states(task.mu_rho, task.sigma_node, 16, np.random.default_rng(0)))
-    end, bonus = relay.relay_hook(task, nr, 1)(obs.astype(np.float32))
+    end, bonus = relay.relay_hook(baselines.full_budget(task), nr, 1)(obs.astype(np.float32))  # NR's own task
     assert not end.any() and np.all(bonus == 0)
     ro = relay.execute(relay.configured(task, switching="max"), nr, task.mu_rho[None], seed=0)
     v = np.stack([relay.value(n, ro.obs[0]) for n in nr])
@@ -1172,35 +1144,35 @@ def test_cl_is_one_policy_warm_started_through_the_stages(tmp_path):
 @pytest.mark.xdist_group("comparison")  # one module fixture, built once on one worker
 def test_confusion_matrices_before_and_after_the_value_regression(comparison):
     task, out, _ = comparison
-    for n in relay.load_graph(task, out / "seed0" / "auto", 0):
+    matrices = json.loads((out / "seed0" / "auto" / "confusion.json").read_text())
+    graph = relay.load_graph(task, out / "seed0" / "auto", 0)
+    assert len(matrices) == len(graph)
+    for k in range(len(graph)):
         for when in ("before", "after"):
-            m = np.array(n.confusion[when]["matrix"])
-            assert m.sum() == 100 and n.confusion[when]["accuracy"] == pytest.approx(np.trace(m) / m.sum())
-        assert n.confusion["after"]["v_bar"] == n.v_bar
+            m = np.array(matrices[str(k)][when]["matrix"])
+            assert m.sum() == 100 and matrices[str(k)][when]["accuracy"] == pytest.approx(np.trace(m) / m.sum())
+    assert matrices[str(len(graph) - 1)]["after"]["v_bar"] == graph[-1].v_bar  # (a parent's V-bar moves on later)
     rows = baselines.confusion_report(task, out, [0], 128, 3, out / "conf", log=lambda *_: None)
     assert {r["when"] for r in rows} == {"before", "after"} and (out / "conf" / "confusion.csv").exists()
 
 
 
 def test_confusion_matrices_before_use_the_value_net_from_before_the_regression():
-    task = small_task(threshold_samples=8, confusion_episodes=8)
-    graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), t0=True)]
-    th = relay.compute_threshold(task, graph, 0, seed=0)
-    relay.set_threshold(task, graph[0], th)
-    before = value_agent(5, 1, feature=1, scale=-100.0)  # the "V before the regression": the mirror image
-    out = relay.confusion_matrices(task, graph, 0, before.v, th, seed=1)
-    v_before = -relay.value(graph[0], th["start_obs"])
-    assert out["before"]["v_bar"] == relay.best_split(v_before, th["good"])  # its own threshold, from Alg. 3's labels
-    assert out["after"]["v_bar"] == graph[0].v_bar and out["before"]["v_bar"] != out["after"]["v_bar"]
-    ro = relay.rollout_node(task, graph, 0, task.sample_states(graph[0].mu, math.sqrt(1.5) * graph[0].sigma, 8,
-                                                               np.random.default_rng(1)), 1)
-    for name, v, v_bar in (("before", -relay.value(graph[0], ro.start_obs), out["before"]["v_bar"]),
-                           ("after", relay.value(graph[0], ro.start_obs), graph[0].v_bar)):
-        pred, ok = v > v_bar, ~ro.failed
-        assert out[name]["matrix"] == [[int(np.sum(pred & ok)), int(np.sum(pred & ~ok))],
-                                       [int(np.sum(~pred & ok)), int(np.sum(~pred & ~ok))]]
-    assert graph[0].agent.value(torch.zeros(1, 5)).item() == pytest.approx(  # V is given back afterwards
-        value_agent(5, 1, feature=1).value(torch.zeros(1, 5)).item())
+    task = small_task(threshold_samples=8)
+    train, data = relay.train_node, relay.regression_data
+    with baselines.recording_confusion(8) as matrices:
+        node = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
+    assert (relay.train_node, relay.regression_data) == (train, data)  # relay is given back afterwards
+    before, after = matrices[0]["before"], matrices[0]["after"]
+    assert after["v_bar"] == node.v_bar and before["v_bar"] != after["v_bar"]  # each V has its own threshold
+    assert np.sum(before["matrix"]) == np.sum(after["matrix"]) == 8
+    assert before["matrix"] != after["matrix"] or before["accuracy"] == after["accuracy"]
+    ro = relay.rollout_node(task, [node], 0, task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, 8,
+                                                                np.random.default_rng(5)), 5)
+    pred, ok = relay.value(node, ro.start_obs) > node.v_bar, ~ro.failed  # "after" is V_k as it was handed out
+    assert after["matrix"] == [[int(np.sum(pred & ok)), int(np.sum(pred & ~ok))],
+                               [int(np.sum(~pred & ok)), int(np.sum(~pred & ~ok))]]
+
 
 def test_cli_analyses_reject_bad_input_with_exit_code_2(capsys):
     for args, message in [(["compare", "cartpole", "--methods", "AUTO,FOO"], "unknown method"),
@@ -1228,17 +1200,6 @@ def test_a_node_that_spends_its_budget_keeps_its_best_evaluated_policy():
     assert any((a != b).any() for a, b in zip(snapshots[384], node.agent.pi.parameters()))
 
 
-def test_a_node_without_progress_stops_after_patience_checks():
-    task = small_task(success=lambda obs, failed: False, node_eval_every=1, root_steps=128 * 10, patience=2)
-    lines = []
-    node = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lines.append)
-    assert node.samples == 128 * 3  # best at the first check, then 2 checks without a better one
-    assert any("no better chain success for 2 checks" in l for l in lines)
-    task.schedule.patience = None  # without patience the node trains to its bar or its whole budget
-    node = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
-    assert node.samples == 128 * 10
-
-
 def test_a_node_is_done_after_two_checks_in_a_row_at_its_bar():
     calls = {"n": 0}
 
@@ -1251,27 +1212,21 @@ def test_a_node_is_done_after_two_checks_in_a_row_at_its_bar():
         assert (node.samples, node.done) == (128 * updates, bar == 0.5)
 
 
-def test_patience_counts_from_min_steps_on():
-    task = small_task(success=lambda obs, failed: False, node_eval_every=1, root_steps=128 * 10, patience=2,
-                      min_steps=128 * 4)
-    node = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
-    assert node.samples == 128 * 5  # the last check before min_steps is update 3; then 2 checks without a better one
-
-
 def test_handover_regression_targets_are_the_parents_return_after_the_handover():
     task = relay.cartpole_task()
     graph = two_node_graph(task, 0.0)
     graph[0].v_bar = float(relay.value(graph[0], task.obs_of_state(np.array([[0, 1.0, 0, 0]])).astype(np.float32))[0])
     ro = relay.execute(task, graph, np.array([[0, 1.5, 0, -6.0], [0, -1.5, 0, 6.0]]), seed=0, start_node=1)
-    segs = relay.handover_segments(task, graph, 1, ro)
-    assert len(segs) == 2
-    gamma = task.ppo.gamma
-    for (X, Y), obs, act, rew in zip(segs, ro.obs, ro.active, ro.rewards):
+    X, Y = relay.handover_targets(task, graph, 1, ro)
+    gamma, i = task.ppo.gamma, 0
+    for obs, act, rew in zip(ro.obs, ro.active, ro.rewards):
         t = int(np.argmax(act != 1))
-        np.testing.assert_array_equal(X, obs[t:len(rew)])  # the root's steps, to the time limit
         n = len(rew) - t
+        np.testing.assert_array_equal(X[i:i + n], obs[t:len(rew)])  # the root's steps, to the time limit
         expected = np.sum(rew[t:] * gamma ** np.arange(n)) + gamma ** n * relay.value(graph[0], obs[-1:])[0]
-        assert Y[0] == pytest.approx(expected, rel=1e-9)  # bootstrapped at the cut
+        assert Y[i] == pytest.approx(expected, rel=1e-9)  # bootstrapped at the cut
+        i += n
+    assert i == len(X) == len(Y)  # both rollouts handed over
 
 
 def test_handover_regression_refits_the_parent_while_the_child_trains(tmp_path):
@@ -1279,8 +1234,8 @@ def test_handover_regression_refits_the_parent_while_the_child_trains(tmp_path):
     graph = relay.learn_relay_networks(task, tmp_path / "a", seed=0, log=lambda *_: None, max_nodes=1)
     before = [p.detach().clone() for p in graph[0].agent.v.parameters()]
     pi_before = [p.detach().clone() for p in graph[0].agent.pi.parameters()]
-    outcomes = iter([False, False, True, True])  # node 1's checks: 0 % at update 2, 100 % at update 4 (kept)
-    task.schedule.check_success = lambda obs, failed: next(outcomes)
+    # the resumed run's line-10 check of node 0 (4 episodes), then node 1's checks: 0 % at update 2, 100 % at 4
+    task.success = planned(*[False] * 4, False, False, True, True)
     graph = relay.learn_relay_networks(task, tmp_path / "a", seed=0, resume=True, log=lambda *_: None)
     assert len(graph) == 2
     assert any((a != b).any() for a, b in zip(before, graph[0].agent.v.parameters()))  # V_0 was refitted ...
@@ -1288,75 +1243,11 @@ def test_handover_regression_refits_the_parent_while_the_child_trains(tmp_path):
         torch.testing.assert_close(a, b)  # ... pi_0 was not
 
 
-def test_alg1_hands_out_the_graph_with_the_best_check_and_stops_after_nodes_that_make_it_worse():
-    assert relay.best_graph_size([0.82, 0.85, 0.0, 0.0]) == 2  # a weak deep node: 82 %, 85 %, then 0 %
-    assert relay.best_graph_size([0.0, 0.0, 0.98]) == 3 and relay.best_graph_size([0.0, 0.0, 0.0]) == 1
-    assert relay.best_graph_size([None, 0.5, 0.5]) == 2  # an unrecorded check loses; ties go to the smaller graph
-    assert relay.stalled([0.82, 0.85, 0.0, 0.0], 2) and not relay.stalled([0.82, 0.85, 0.0], 2)
-    assert not relay.stalled([0.0, 0.0, 0.0, 0.0], 2)  # 0 % after 0 % is not worse: a stepping stone
-    assert not relay.stalled([0.5, 0.4, 0.5], 2)
-
-
 def planned(*outcomes):
     """A success test that gives these outcomes, one per episode it judges, then False: checks
     whose rates the test sets, whatever the tiny policies do."""
     it = iter(outcomes)
     return lambda obs, failed: next(it, False)
-
-
-def three_checked_nodes(out, max_nodes=None):
-    """Alg. 1's line-10 checks of 1, 2, 3 nodes: 0 %, 100 %, 0 % (2 episodes each). Every node's
-    checks from rho_k: 0 % at update 2, 100 % at update 4, so each child keeps its second check
-    and its parent's V as the hand-over regression left it there."""
-    task = small_task(keep_best=True, graph_patience=None, success_target=2.0,
-                      max_nodes=3, eval_episodes=2, node_steps=512, node_success=2.0,
-                      success=planned(False, False, True, True, False, False),
-                      check_success=planned(False, False, *[False, False, True, True] * 2))
-    return task, relay.learn_relay_networks(task, out, seed=0, max_nodes=max_nodes, log=lambda *_: None)
-
-
-def test_alg1_keeps_the_best_graph_as_it_was_when_checked(tmp_path):
-    task, graph = three_checked_nodes(tmp_path / "a")
-    trained = relay.load_graph(task, tmp_path / "a", 0)
-    checks = [n.check for n in trained]
-    assert checks == [0.0, 1.0, 0.0] and len(graph) == relay.best_graph_size(checks) == 2
-    _, two = three_checked_nodes(tmp_path / "b", max_nodes=2)  # the same run, stopped at its 2-node check
-    obs = task.obs_of_state(task.sample_states(task.mu_rho, task.sigma_node, 8, np.random.default_rng(0)))
-    obs = obs.astype(np.float32)
-    for n, m in zip(graph, two):  # what Alg. 1 hands out is the graph its check saw ...
-        np.testing.assert_array_equal(relay.value(n, obs), relay.value(m, obs))
-        assert n.v_bar == m.v_bar
-    assert np.any(relay.value(graph[1], obs) != relay.value(trained[1], obs))  # ... not V_1 as node 2 refitted it
-    handed, all_nodes = relay.handed_out(task, tmp_path / "a")
-    assert len(handed) == 2 and len(all_nodes) == 3
-    np.testing.assert_array_equal(relay.value(handed[1], obs), relay.value(graph[1], obs))
-    ev = relay.evaluate(task, handed, 0, 2)
-    s = relay.summary(task, handed, ev, 0, 0.0, all_nodes)  # the CLI's table: 2 nodes used, 3 paid for
-    assert (s["nodes"], s["trained_nodes"], s["samples"]) == (2, 3, sum(n.samples for n in all_nodes))
-    lines = []
-    relay.print_summary(s, lines.append)
-    assert any("handed out the best, the first 2 nodes" in l for l in lines)
-
-
-def test_comparison_counts_every_node_alg1_trained_when_it_hands_out_fewer(tmp_path):
-    task = small_task(keep_best=True, graph_patience=None, success_target=2.0, max_nodes=3, eval_episodes=2,
-                      success=planned(False, False, True, True, False, False), check_success=lambda o, f: False)
-    auto, one = baselines.compare(task, tmp_path, [6], every=10 ** 6, episodes=3, log=lambda *_: None,
-                              methods=("AUTO", "ONE"), write=False)
-    handed, trained = relay.handed_out(task, tmp_path / "seed6" / "auto")
-    assert (len(handed), len(trained)) == (2, 3)  # line-10 checks 0 %, 100 %, 0 %: 2 of 3 nodes handed out
-    assert auto["nodes"] == 2 and auto["samples"] == sum(n.samples for n in trained) > sum(n.samples for n in handed)
-    assert auto["curve"][-1]["samples"] == auto["samples"] and one["samples"] == auto["samples"]
-
-
-def test_alg1_stops_when_the_last_nodes_made_the_graph_worse(tmp_path):
-    task = small_task(keep_best=True, graph_patience=1, success_target=2.0, max_nodes=4, eval_episodes=2,
-                      success=planned(True, True, True, True, True, False), check_success=lambda o, f: False)
-    lines = []
-    relay.learn_relay_networks(task, tmp_path, seed=3, log=lines.append)
-    checks = [n.check for n in relay.load_graph(task, tmp_path, 3)]
-    assert checks == [1.0, 1.0, 0.5]  # the third node made the graph worse: Alg. 1 stops, one short of max_nodes
-    assert any("below its best check" in l for l in lines)
 
 
 @pytest.mark.xdist_group("comparison")  # one module fixture, built once on one worker
@@ -1380,7 +1271,7 @@ def test_handover_targets_bootstrap_where_a_non_parent_switch_cuts_the_parent():
     graph[0].v_bar = float(relay.value(graph[0], task.obs_of_state(np.array([[0, 2.0, 0, 0]])).astype(np.float32))[0])
     graph[1].v_bar = -1e9
     ro = relay.execute(task, graph, np.array([[0.0, 0.3, 0.0, 4.0]]), seed=0, start_node=0)
-    (X, Y), = relay.handover_segments(task, graph, 1, ro)  # the root's first stretch, until it switches to node 1
+    X, Y = relay.handover_targets(task, graph, 1, ro)  # the root's first stretch, until it switches to node 1
     obs, act, rew = ro.obs[0], ro.active[0], ro.rewards[0]
     end = int(np.argmax(act == 1))
     assert len(X) == end > 0
@@ -1454,7 +1345,7 @@ def test_kl_is_finite_on_robot_states_whose_x_entry_has_no_spread():
 def merged_graph(task):
     """Chain 0: root 0 <- node 1; chain 1: root 2 <- edge 3, a merge edge of node 1 (its rho,
     relaying to root 2). The roots' V rises with cos(theta) and they take over above V at theta = 1."""
-    roots = [relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), t0=True, chain=c)
+    roots = [relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), chain=c)
              for c in (0, 1)]
     v_bar = float(relay.value(roots[0], task.obs_of_state(np.array([[0, 1.0, 0, 0]])).astype(np.float32))[0])
     for r in roots:
@@ -1467,7 +1358,6 @@ def merged_graph(task):
 def test_a_merged_node_executes_through_either_parent():
     task = relay.cartpole_task()
     graph = merged_graph(task)
-    assert relay.edges_of(graph) == {1: [1, 3]}
     starts = np.array([[0, 1.5, 0, -6.0], [0, -1.5, 0, 6.0]])  # swinging up through |theta| = 1, either side
     ro = relay.execute(task, graph, starts, seed=0)
     # by value: V_1 rises with sin(theta), V_3 falls with it, so each side takes its own edge
@@ -1481,38 +1371,15 @@ def test_a_merged_node_executes_through_either_parent():
         assert set(a) == ({1, 0} if a[0] == 1 else {3, 2})  # each path leads to its own root
 
 
-def test_the_zone_start_rule_begins_at_the_shallowest_node_whose_zone_holds_the_state():
-    task = relay.cartpole_task()
-    root = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), t0=True)
-    root.v_bar = float(relay.value(root, task.obs_of_state(np.array([[0, 1.0, 0, 0]])).astype(np.float32))[0])
-    gap = relay.Node(task.mu_rho, task.sigma_node, 0, value_agent(5, 1, feature=1, scale=200.0), v_bar=1e9)  # no zone
-    deep = relay.Node(task.mu_rho, task.sigma_node, 1, value_agent(5, 1, feature=1, scale=300.0), v_bar=-1e9)
-    graph = [root, gap, deep]  # V_2 > V_1 > V_0 where cos(theta) > 0 (each scales it more)
-    assert [relay.depth(graph, k) for k in range(3)] == [0, 1, 2]
-    starts = np.array([[0, 0.5, 0, 0], [0, 1.5, 0, 0]])  # inside the root's zone; outside it (cos > 0 still)
-    obs = task.obs_of_state(starts).astype(np.float32)
-    allowed = np.ones(3, bool)
-    assert relay.start_nodes(task, graph, obs, allowed).tolist() == [2, 2]  # the paper: the highest V
-    task.alg2.start_rule = "zone"
-    assert relay.start_nodes(task, graph, obs, allowed).tolist() == [0, 2]
-    ro = relay.execute(task, graph, starts, seed=0)
-    assert ro.active[0][0] == 0 and np.all(ro.active[1][:2] == 2)  # node 1's zone holds neither: no hand-over
-    deep.v_bar = 1e9  # no zone holds the second start: the highest V
-    assert relay.start_nodes(task, graph, obs, allowed).tolist() == [0, 2]
-    task.alg2.start_rule = "lowest"
-    with pytest.raises(relay.RelayError, match="start_rule"):
-        relay.start_nodes(task, graph, obs, allowed)
-
-
 def test_a_chain_after_the_junction_runs_the_earlier_chains_nodes_then_its_merge_edge():
     task = relay.cartpole_task()
     graph = merged_graph(task)
     graph[1].v_bar = -1e9  # node 4 below the junction hands over to node 1 at once
     graph.append(relay.Node(task.mu_rho, task.sigma_node, 1, value_agent(5, 1, feature=1), chain=0))
-    assert relay.chain_entries(graph, 0) == [0, 1, 4] and relay.chain_entries(graph, 1) == [2, 3, 4]
+    assert chains.chain_entries(graph, 0) == [0, 1, 4] and chains.chain_entries(graph, 1) == [2, 3, 4]
     start = np.array([[0, 1.5, 0, -6.0]])  # by value node 1 would keep its own edge here
-    first = relay.execute(task, graph, start, 0, start_node=4, among=relay.chain_entries(graph, 0)).active[0]
-    second = relay.execute(task, graph, start, 0, start_node=4, among=relay.chain_entries(graph, 1)).active[0]
+    first = relay.execute(task, graph, start, 0, start_node=4, among=chains.chain_entries(graph, 0)).active[0]
+    second = relay.execute(task, graph, start, 0, start_node=4, among=chains.chain_entries(graph, 1)).active[0]
     assert first[0] == 1 and set(first) == {1, 0}  # chain 0 keeps node 1's own edge to root 0
     assert second[0] == 3 and set(second) == {3, 2}  # chain 1 takes the merge edge at the junction
 
@@ -1566,7 +1433,7 @@ def test_cartpole_side_is_where_the_pole_was_last_caught_from():
     def side(thetas):
         s = np.zeros((len(thetas), 4))
         s[:, 1] = thetas
-        return relay.cartpole_side(task.obs_of_state(s))
+        return chains.cartpole_side(task.obs_of_state(s))
     assert side([math.pi, 2.0, 0.5, 0.0, 0.0]) == "left"  # theta > 0: leaning towards -x
     assert side([math.pi, -2.0, -0.5, 0.0]) == "right"
     assert side([math.pi, 2.0, 0.5, 2.0, math.pi, -2.0, -0.5, 0.0]) == "right"  # over the top once, caught on the right
@@ -1580,42 +1447,6 @@ def test_robot_chain_roots_lean_back_then_forward_and_sample_valid_states(name):
     assert mu0[2] > task.mu_rho0[2] > mu1[2]  # torso pitch: back, then forward
     s = task.sample_states(mu0, sigma0, 16, np.random.default_rng(0))
     assert task.constraint(s).min() > -1e-9
-
-
-def test_a_node_that_is_not_done_is_trained_again_from_its_parent_as_it_was(tmp_path):
-    task = small_task(success=lambda obs, failed: False, node_eval_every=1,
-                      node_steps=256, node_tries=3)
-    root = relay.train_node(task, [], task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
-    mu = task.mu_rho0 + 0.3
-    single = [copy.deepcopy(root)]  # reference: one plain PolicySearch run from the same parent
-    relay.train_node(task, single, mu, task.sigma_node, 0, seed=5, log=lambda *_: None)
-    graph, lines, starts = [copy.deepcopy(root)], [], []
-
-    def on_update_for(spent):  # called as each try begins: V_0 must be the root's as it was before try 1
-        starts.append((spent, [p.detach().clone() for p in graph[0].agent.v.parameters()]))
-        return None
-    node = relay.train_node_tries(task, graph, mu, task.sigma_node, 0, seed=5, log=lines.append,
-                                  on_update_for=on_update_for)
-    assert len(graph) == 2 and graph[1] is node and node.tries == 3 and not node.done
-    assert [spent for spent, _ in starts] == [0, single[1].samples, 2 * single[1].samples]
-    for _, v0 in starts:
-        for a, b in zip(v0, root.agent.v.parameters()):
-            torch.testing.assert_close(a, b)  # each try's hand-over regression starts from the same V_0
-    assert node.samples == 3 * single[1].samples  # every try counts
-    assert sum("from a fresh policy" in l for l in lines) == 2
-    # every check was 0 %: the first try is kept, with V_0 as its hand-over regression left it
-    for a, b in zip(single[1].agent.parameters(), node.agent.parameters()):
-        torch.testing.assert_close(a, b)
-    for a, b in zip(single[0].agent.v.parameters(), graph[0].agent.v.parameters()):
-        torch.testing.assert_close(a, b)
-    relay.save_graph(task, graph, tmp_path, seed=0)  # graph.json records the tries
-    loaded = relay.load_graph(task, tmp_path, seed=0)[1]
-    assert (loaded.tries, loaded.done, loaded.node_check, loaded.samples) == (3, False, 0.0, node.samples)
-    task = small_task(success=lambda obs, failed: True, node_success=0.5, node_eval_every=1, node_steps=256,
-                      node_tries=3)  # done at the first try: one run, as train_node
-    graph = [copy.deepcopy(root)]
-    node = relay.train_node_tries(task, graph, mu, task.sigma_node, 0, seed=5, log=lambda *_: None)
-    assert node.done and node.tries == 1 and node.samples == 256 and len(graph) == 2
 
 
 # ------------------------------------------------------------------ what a node keeps, what Alg. 1 reports
@@ -1637,8 +1468,7 @@ def kept_child():
     graph = []
     relay.train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
     v_bar_trained = graph[0].v_bar
-    outcomes = iter([True, False, True, True])  # the checks' episodes, in order: 50 % at update 2, 100 % at 4
-    task.schedule.check_success = lambda obs, failed: next(outcomes)
+    task.success = planned(True, False, True, True)  # the checks' episodes, in order: 50 % at update 2, 100 % at 4
     seen = {}
 
     def on_update(samples):
@@ -1651,7 +1481,7 @@ def kept_child():
 def test_a_node_that_is_not_done_ends_on_its_best_checked_policy_not_on_its_last_update(kept_child):
     task, graph, seen, _, lines = kept_child
     child = graph[1]
-    assert child.samples == 128 * 5 and not child.done and child.node_check == 1.0  # the rate of the policy kept
+    assert child.samples == 128 * 5 and not child.done
     assert same_tensors(policy_part(child.agent), seen[4][0])  # update 4's policy, the best check ...
     assert not same_tensors(policy_part(child.agent), seen[5][0])  # ... not update 5's, which no check saw
     assert any("keeping the policy of update 4" in l for l in lines)
@@ -1674,30 +1504,31 @@ def test_the_handover_regression_recomputes_v_bar_for_the_refitted_v(kept_child)
     np.testing.assert_array_equal(root.zone, th["starts"][relay.value(root, th["start_obs"]) > root.v_bar])
 
 
-def test_nr_and_cl_spend_every_sample_auto_spent_when_alg1_hands_out_fewer_nodes(tmp_path):
+def test_nr_and_cl_spend_every_sample_auto_spent(tmp_path):
     task = small_task(eval_episodes=2)
     torch.manual_seed(0)
     mus = [task.mu_rho0, np.array([0.0, 1.0, 0.0, 0.0]), np.array([0.0, 2.0, 0.0, 0.0])]
     trained = [relay.Node(mu, task.sigma_node, k - 1 if k else None, Agent(5, 1, (16, 16)), 1.0, samples=s,
-                          t0=k == 0, check=c) for k, (mu, s, c) in enumerate(zip(mus, [128, 256, 128], [0.5, 1.0, 0.0]))]
+                          check=c) for k, (mu, s, c) in enumerate(zip(mus, [128, 256, 128], [0.5, 1.0, 0.0]))]
     auto = tmp_path / "seed0" / "auto"
     relay.save_graph(task, trained, auto, 0)
-    relay.save_graph(task, trained[:2], auto / "best", 0)  # Alg. 1 handed out 2 of its 3 nodes
-    (auto / "result.json").write_text(json.dumps({"method": "AUTO", "seed": 0, "nodes": 2, "samples": 512}))
+    (auto / "result.json").write_text(json.dumps({"method": "AUTO", "seed": 0, "nodes": 3, "samples": 512}))
     results = baselines.compare(task, tmp_path, [0], every=10 ** 6, episodes=2, log=lambda *_: None,
                             methods=("AUTO", "ONE", "NR", "CL"), write=False)
     assert {r["method"]: r["samples"] for r in results} == {"AUTO": 512, "ONE": 512, "NR": 512, "CL": 512}
     assert [n.samples for n in relay.load_graph(task, tmp_path / "seed0" / "nr", 0)] == [128, 256, 128]
 
 
-def test_the_summary_gives_alg1s_own_check_beside_the_fresh_evaluation_and_why_they_differ():
-    s = {"task": "cartpole", "seed": 0, "nodes": 1, "trained_nodes": 1, "samples": 128, "checks": [0.97],
+def test_the_summary_counts_nodes_and_fresh_rollouts():
+    s = {"task": "cartpole", "seed": 0, "nodes": 1, "samples": 128, "checks": [0.97],
          "wall_seconds": 1.0, "node_seconds": 1.0, "success_rate": 0.98, "mean_return": 1.0, "eval_episodes": 100,
          "per_node": [], "root_alone": None}
     lines = []
     relay.print_summary(s, lines.append)
     assert any("1 node," in l and "98% over 100 fresh rollouts" in l for l in lines)  # "1 node", not "1 nodes"
-    assert any("line-10 check of the same graph: 97% on other starts" in l and "unbiased" in l for l in lines)
+    s.update(nodes=2, root_alone={"success_rate": 0.5, "mean_return": 2.0})
+    relay.print_summary(s, lines.append)
+    assert any("2 nodes," in l for l in lines) and lines[-1].startswith("node 0 alone from the same starts: success 50%")
 
 
 def test_library_training_runs_torch_on_one_thread_as_the_cli_does(tmp_path):
@@ -1820,7 +1651,7 @@ def test_the_readme_states_the_node_bars_the_tasks_use():
 # ------------------------------------------------------------------ seed sweeps (experiments/seeds.py): real subprocesses
 SEEDS = HERE / "experiments" / "seeds.py"
 TINY_SWEEP_TASK = TINY_TASK_BASE + "\ndef task():\n    return tiny()\n"
-KEYS = ("samples", "success_rate", "mean_return", "nodes", "trained_nodes")
+KEYS = ("samples", "success_rate", "mean_return", "nodes")
 
 
 def default_sigint():  # a shell's background job inherits SIGINT ignored; Ctrl-C needs Python's handler

@@ -18,7 +18,11 @@ the finished seeds as it would have after running them one by one.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import copy
+import dataclasses
 import json
+import math
 import os
 import shutil
 import sys
@@ -32,8 +36,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # render.py beside this file
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # `import relay` from any working directory
-from relay import (TASKS, Node, RelayError, Task, _count, _Parser, configured, execute, get_task,  # noqa: E402
-                   handed_out, learn_relay_networks, load_graph, node_seed, save_graph, train_node)
+import relay  # noqa: E402
+from relay import (TASKS, Node, RelayError, Task, _count, _Parser, best_split, configured, execute,  # noqa: E402
+                   get_task, learn_relay_networks, load_graph, node_seed, rollout_node, save_graph, train_node, value)
 from render import NODE_COLOURS, _pyplot  # noqa: E402
 
 
@@ -62,14 +67,20 @@ class TestingCurve:
         return on_update
 
 
+def full_budget(task: Task, t0: bool = False, hidden: tuple | None = None) -> Task:
+    """The baselines' training task: every node trains its whole budget (a check never makes it done),
+    a root under T_0 only if `t0`, with hidden sizes `hidden` (default the task's)."""
+    return configured(task, node_success=math.inf, **({} if t0 else {"root_termination": None}),
+                      ppo=dataclasses.replace(task.ppo, hidden=hidden or task.ppo.hidden))
+
+
 def train_one(task: Task, samples: int, seed: int, log=print, hidden: tuple | None = None,
               curve: TestingCurve | None = None) -> list[Node]:
     """ONE: one PPO policy trained on the original task from rho (no T_0, no relay) with
     `samples` samples and hidden sizes `hidden`, as a one-node graph so `evaluate` runs it."""
     graph: list[Node] = []
-    train_node(task, graph, task.mu_rho, task.sigma_rho, None, node_seed(seed, 99), log, budget=samples,
-               label="ONE", uses_t0=False, early_stop=False, hidden=hidden,
-               on_update=None if curve is None else curve.watch(graph, 0))
+    train_node(full_budget(task, hidden=hidden), graph, task.mu_rho, task.sigma_rho, None, node_seed(seed, 99), log,
+               budget=samples, label="ONE", on_update=None if curve is None else curve.watch(graph, 0))
     return graph
 
 
@@ -87,9 +98,8 @@ def train_nr(task: Task, auto: list[Node], seed: int, log=print, curve: TestingC
     graph: list[Node] = []
     for k, node in enumerate(auto):
         offset = sum(n.samples for n in graph)
-        train_node(task, graph, node.mu, node.sigma, None, node_seed(seed, k), log, budget=node.samples,
-                   label=f"NR {k}", uses_t0=k == 0, early_stop=False,
-                   on_update=None if curve is None else curve.watch(graph, offset))
+        train_node(full_budget(task, t0=k == 0), graph, node.mu, node.sigma, None, node_seed(seed, k), log,
+                   budget=node.samples, label=f"NR {k}", on_update=None if curve is None else curve.watch(graph, offset))
     return graph
 
 
@@ -100,11 +110,11 @@ def train_cl(task: Task, auto: list[Node], seed: int, log=print, curve: TestingC
     agent, offset, stage = None, 0, []
     for k, node in enumerate(auto):
         stage = []
-        train_node(task, stage, node.mu, node.sigma, None, node_seed(seed, 50 + k), log, budget=node.samples,
-                   label=f"CL {k}", uses_t0=k == 0, early_stop=False, agent=agent,
+        train_node(full_budget(task, t0=k == 0), stage, node.mu, node.sigma, None, node_seed(seed, 50 + k), log,
+                   budget=node.samples, label=f"CL {k}", agent=agent,
                    on_update=None if curve is None else curve.watch(stage, offset))
         agent, offset = stage[0].agent, offset + stage[0].samples
-    stage[0].samples, stage[0].t0 = offset, False  # the final policy runs on the original task
+    stage[0].samples = offset  # the final policy runs on the original task
     return stage
 
 
@@ -127,29 +137,29 @@ def compare(task: Task, out: Path, seeds: list[int], every: int, episodes: int, 
     so an interrupted comparison continues."""
     results = []
     for seed in seeds:
-        auto, auto_trained = None, []  # AUTO's handed-out graph; every node it trained (the samples it spent)
+        auto = auto_trained = None  # AUTO's graph: the samples of all its nodes are what every method spends
         for method in methods:
             folder = out / f"seed{seed}" / method.lower()
             rfile = folder / "result.json"
             if rfile.exists():
                 results.append(json.loads(rfile.read_text()))
                 if method == "AUTO":
-                    auto, auto_trained = handed_out(task, folder)
+                    auto = auto_trained = load_graph(task, folder)
                 continue
             if method in ("ONE", "NR", "CL") and auto is None:
                 raise RelayError(f"{method} needs AUTO's graph for seed {seed}: include AUTO in the methods")
             log(f"=== {method}, seed {seed}")
             exec_task = task if method != "NR" else configured(task, switching="max")
-            train_task = (configured(task, confusion_episodes=task.schedule.confusion_episodes or 100)
-                          if method == "AUTO" else task)
             curve = TestingCurve(task, every, episodes, seed + 500, exec_task)
             t0 = time.perf_counter()
             if method in ("AUTO", "MANUAL"):
                 _start_afresh(folder)
-                learn_relay_networks(train_task, folder, seed, log=log, mode=method.lower(), curve=curve)
-                graph, trained = handed_out(task, folder)  # what Alg. 1 handed out; samples: every trained node
+                with recording_confusion(100 if method == "AUTO" else 0) as matrices:
+                    graph = trained = learn_relay_networks(task, folder, seed, log=log, mode=method.lower(),
+                                                           curve=curve)
                 if method == "AUTO":
-                    auto, auto_trained = graph, trained
+                    auto = auto_trained = graph
+                    (folder / "confusion.json").write_text(json.dumps(matrices, indent=1))
             else:
                 if method == "ONE":
                     graph = train_one(task, sum(n.samples for n in auto_trained), seed, log, one_hidden(task, auto),
@@ -271,7 +281,7 @@ def alpha_sweep(task: Task, out: Path, seeds: list[int], alphas: list[float], ev
                                   if r["samples"] <= meta["nodes"][0]["samples"]]
                     curve.next = (curve.rows[-1]["samples"] // every + 1) * every if curve.rows else every
                 learn_relay_networks(configured(task, alpha=a), folder, seed, log=log, curve=curve, resume=resume)
-                graph, trained = handed_out(task, folder)  # samples count every trained node
+                graph = trained = load_graph(task, folder)
                 ev = execute(task, graph, curve.starts, curve.seed)
                 rfile.write_text(json.dumps({"alpha": a, "seed": seed, "nodes": len(graph),
                                              "samples": int(sum(n.samples for n in trained)),
@@ -289,7 +299,7 @@ def size_sweep(task: Task, out: Path, seeds: list[int], fractions: list[float], 
     rows = []
     for seed in seeds:
         compare(task, compare_out, [seed], every, episodes, log, methods=("AUTO",), write=False)
-        auto, trained = handed_out(task, compare_out / f"seed{seed}" / "auto")
+        auto = trained = load_graph(task, compare_out / f"seed{seed}" / "auto")
         for f in fractions:
             folder = out / f"size{f:g}" / f"seed{seed}"
             rfile = folder / "result.json"
@@ -334,6 +344,49 @@ def _write_sweep(rows: list[dict], csv: Path, png: Path, key: str, label: str, l
     log(f"{csv} and {png} written")
 
 
+@contextlib.contextmanager
+def recording_confusion(episodes: int):
+    """Paper Fig. 3c/d while relay trains (episodes > 0): for every node k, "V_k(s) > V-bar_k" as a
+    predictor of "the rollout from s is not ended by a failure condition", over `episodes` fresh
+    single-node rollouts from 1.5 Sigma_k, with V_k before and after the additional value regression
+    (each with its own Alg. 3 threshold, from the same labelled starts). relay.regression_data is
+    wrapped to keep V_k's network just before the regression (train_node calls it for node k last),
+    relay.train_node to compute the matrices when the node is done. Yields {k: {"before", "after"}}:
+    rows predicted good/bad, columns not failed/failed."""
+    matrices, kept = {}, {}
+    data, train = relay.regression_data, relay.train_node
+
+    def regression_data(task, graph, k, seed):
+        if k == len(graph) - 1:
+            kept["v"] = copy.deepcopy(graph[k].agent.v)
+        return data(task, graph, k, seed)
+
+    def train_node(task, graph, *args, **kwargs):
+        node = train(task, graph, *args, **kwargs)
+        k, th, seed = len(graph) - 1, node.alg3, (args[3] if len(args) > 3 else kwargs["seed"]) + 5
+        starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, episodes, np.random.default_rng(seed))
+        ro = rollout_node(task, graph, k, starts, seed)
+        after_v, v_net = value(node, ro.start_obs), node.agent.v
+        node.agent.v = kept["v"]  # V_k before the regression, for a moment
+        try:
+            before_v, before_th = value(node, ro.start_obs), value(node, th["start_obs"])
+        finally:
+            node.agent.v = v_net
+        ok, matrices[k] = ~ro.failed, {}
+        for name, v, v_bar in (("before", before_v, best_split(before_th, th["good"])), ("after", after_v, node.v_bar)):
+            pred = v > v_bar
+            m = [[int(np.sum(pred & ok)), int(np.sum(pred & ~ok))], [int(np.sum(~pred & ok)), int(np.sum(~pred & ~ok))]]
+            matrices[k][name] = {"v_bar": float(v_bar), "matrix": m, "accuracy": float(np.mean(pred == ok))}
+        return node
+
+    if episodes:
+        relay.regression_data, relay.train_node = regression_data, train_node
+    try:
+        yield matrices
+    finally:
+        relay.regression_data, relay.train_node = data, train
+
+
 def confusion_report(task: Task, compare_out: Path, seeds: list[int], every: int, episodes: int,
                      out: Path, log=print) -> list[dict]:
     """Fig. 3c/d from the comparison's AUTO graphs (trained there if missing): per node, the
@@ -342,9 +395,10 @@ def confusion_report(task: Task, compare_out: Path, seeds: list[int], every: int
     rows = []
     for seed in seeds:
         compare(task, compare_out, [seed], every, episodes, log, methods=("AUTO",), write=False)
-        for k, n in enumerate(load_graph(task, compare_out / f"seed{seed}" / "auto", seed)):
+        matrices = json.loads((compare_out / f"seed{seed}" / "auto" / "confusion.json").read_text())
+        for k in range(len(matrices)):
             for when in ("before", "after"):
-                c = n.confusion[when]
+                c = matrices[str(k)][when]
                 (tp, fp), (fn, tn) = c["matrix"]
                 rows.append({"seed": seed, "node": k, "when": when, "v_bar": c["v_bar"], "pred_good_ok": tp,
                              "pred_good_failed": fp, "pred_bad_ok": fn, "pred_bad_failed": tn,

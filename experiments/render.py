@@ -9,6 +9,7 @@ matplotlib) and, with --gif, DIR/graph.gif (render extra: pygame, pillow).
 """
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -17,7 +18,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # `import relay` from any working directory
 import relay  # noqa: E402
-from relay import Node, RelayError, Rollouts, Task, depth  # noqa: E402
+from relay import Node, RelayError, Rollouts, Task  # noqa: E402
+
+
+def depth(graph: list[Node], k: int) -> int:
+    """Hand-overs from node k to its root (0 for a root)."""
+    n = 0
+    while graph[k].parent is not None:
+        k, n = graph[k].parent, n + 1
+    return n
 
 
 def _pyplot():
@@ -125,12 +134,15 @@ def render_graph(task: Task, graph: list[Node], path: Path, seed: int, fps: int 
     every = max(1, round(env.metadata.get("render_fps", fps) / fps))  # about real time
     env.close()
     start = task.sample_states(task.mu_rho, task.sigma_rho, 1, np.random.default_rng(seed))
+    frames = []
+    filming = dataclasses.replace(task, make_env=lambda **kw: Filmed(task.make_env(render_mode="rgb_array", **kw),
+                                                                       every, frames))
     try:
-        ro = relay.execute(task, graph, start, seed, frame_every=every)
+        ro = relay.execute(filming, graph, start, seed)
     except gym.error.DependencyNotInstalled as e:
         raise RelayError(f"--gif: {e}") from None
     images = []
-    for t, frame in ro.frames[0]:
+    for t, frame in frames:
         k = int(ro.active[0][t])
         img = Image.fromarray(frame)
         draw = ImageDraw.Draw(img)
@@ -141,6 +153,23 @@ def render_graph(task: Task, graph: list[Node], path: Path, seed: int, fps: int 
         images.append(img)
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
     return len(images)
+
+
+class Filmed(gym.Wrapper):
+    """Keeps (step, rgb frame) in `frames`: the state execution starts from and every `every`th step."""
+
+    def __init__(self, env: gym.Env, every: int, frames: list):
+        super().__init__(env)
+        self.every, self.frames, self.t = every, frames, 0
+
+    def step(self, action):
+        if not self.frames:  # the start, as the task's reset_to installed it
+            self.frames.append((0, self.env.render()))
+        out = self.env.step(action)
+        self.t += 1
+        if self.t % self.every == 0 or out[2] or out[3]:
+            self.frames.append((self.t, self.env.render()))
+        return out
 
 
 def main(argv=None) -> int:
@@ -156,7 +185,7 @@ def main(argv=None) -> int:
         task = relay.get_task(args.task)
         if not args.dir.is_dir():
             raise RelayError(f"run folder {args.dir} does not exist")
-        graph, _ = relay.handed_out(task, args.dir)
+        graph = relay.load_graph(task, args.dir)
         ev = relay.evaluate(task, graph, args.seed + 7, args.episodes)  # the first starts of relay.py --evaluate
         for name, ok in (("rollouts.png", plot_rollouts(ev, args.dir / "rollouts.png", obs_names=obs_names(task))),
                          ("graph.png", plot_graph(task, graph, args.dir / "graph.png"))):

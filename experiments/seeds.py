@@ -37,7 +37,7 @@ sys.path.insert(0, str(REPO))  # `import relay` from any working directory
 
 # relay.py arguments the sweep sets itself, or that make a run write no DIR/seedN/summary.json
 OWN_ARGS = ("--seed", "--out", "--resume", "--evaluate", "--baseline", "--samples", "--render")
-COLUMNS = ["seed", "nodes", "trained_nodes", "samples", "success", "mean_return", "wall_s", "wall_from"]
+COLUMNS = ["seed", "nodes", "samples", "success", "mean_return", "wall_s", "wall_from"]
 
 
 USAGE = """
@@ -336,18 +336,17 @@ def rows_of(out: Path, seeds: list[int]) -> list[dict]:
         s = read_summary(out, seed)
         if s is not None:
             w, source = wall(s)
-            rows.append({"seed": seed, "nodes": s["nodes"], "trained_nodes": s.get("trained_nodes", s["nodes"]),
-                         "samples": s["samples"], "success": s["success_rate"], "mean_return": s["mean_return"],
+            rows.append({"seed": seed, "nodes": s["nodes"], "samples": s["samples"], "success": s["success_rate"], "mean_return": s["mean_return"],
                          "wall_s": w, "wall_from": source})
     return rows
 
 
 def markdown(rows: list[dict], seeds: list[int], task_name: str, target: float) -> str:
     """The per-seed table and one summary line."""
-    lines = ["| seed | nodes | trained nodes | samples | success | mean return | wall s | wall from |",
-             "|---:|---:|---:|---:|---:|---:|---:|:---|"]
+    lines = ["| seed | nodes | samples | success | mean return | wall s | wall from |",
+             "|---:|---:|---:|---:|---:|---:|:---|"]
     for r in rows:
-        lines.append(f"| {r['seed']} | {r['nodes']} | {r['trained_nodes']} | {r['samples']:,d} | "
+        lines.append(f"| {r['seed']} | {r['nodes']} | {r['samples']:,d} | "
                      f"{100 * r['success']:.0f}% | {r['mean_return']:.1f} | {r['wall_s']:.0f} | {r['wall_from']} |")
     succ = [r["success"] for r in rows]
     reach = sum(v >= target for v in succ)
