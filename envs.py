@@ -731,7 +731,12 @@ class PlanarHumanoid(PlanarRobot):
 
     ## Arguments
     `gymnasium.make("RelayPlanarHumanoid-v0", render_mode=None, root_termination=False,
-    torso_assist=0.0)`.
+    torso_assist=0.0, lock=())`. `lock` narrows hinges, each named by its child link (right_thigh
+    = right hip, right_shin = knee, right_foot = ankle, right_upper_arm = shoulder, right_forearm
+    = elbow; left_ alike): a sequence of names locks each at the standing pose (q = 0), a mapping
+    name -> (lo, hi) rad limits it to that range inside its own limits (lo == hi: locked at lo).
+    The motor torque still acts (a lock takes it up); starts are clipped into the ranges (a
+    locked hinge starts at rest). Inside the ranges the physics is the unconstrained robot's.
 
     ## Version History
     v0: first version; masses and sizes are round numbers of an adult's proportions, not a
@@ -742,11 +747,34 @@ class PlanarHumanoid(PlanarRobot):
     root_height = (0.9, 2.0)
     root_angle = 1.0
 
-    def __init__(self, render_mode: str | None = None, root_termination: bool = False, torso_assist: float = 0.0):
+    def __init__(self, render_mode: str | None = None, root_termination: bool = False, torso_assist: float = 0.0,
+                 lock=()):
         if torso_assist < 0:
             raise ValueError(f"torso_assist must be >= 0 (N m/rad), got {torso_assist}")
         self.torso_assist = float(torso_assist)
+        self.lock = self.lock_ranges(lock)
         super().__init__(render_mode, root_termination)
+
+    @classmethod
+    def lock_ranges(cls, lock) -> dict:
+        """`lock` (names, or name -> (lo, hi)) as {hinge index j (child link j + 1): (lo, hi)};
+        ValueError for a name that is no hinge's, or a range outside that hinge's limits."""
+        if isinstance(lock, str):
+            raise ValueError(f"lock must be a sequence of link names or a mapping name -> (lo, hi), got {lock!r}")
+        items = lock.items() if isinstance(lock, dict) else ((name, (0.0, 0.0)) for name in lock)
+        names = [l.name for l in cls.links[1:]]
+        out = {}
+        for name, rng in items:
+            if name not in names:
+                raise ValueError(f"lock: unknown link {name!r} (the torso has no hinge); choose from {', '.join(names)}")
+            j = names.index(name)
+            lo, hi = (float(v) for v in rng)
+            limits = cls.links[j + 1].limits
+            if not limits[0] <= lo <= hi <= limits[1]:
+                raise ValueError(f"lock: {name}'s range ({lo:.4g}, {hi:.4g}) must satisfy lo <= hi inside its limits "
+                                 f"({limits[0]:.4g}, {limits[1]:.4g}) rad")
+            out[j] = (lo, hi)
+        return out
 
     def _build(self):
         super()._build()
@@ -754,6 +782,20 @@ class PlanarHumanoid(PlanarRobot):
             spring = pymunk.DampedRotarySpring(self.space.static_body, self.bodies[0], 0.0, self.torso_assist,
                                                0.1 * self.torso_assist)
             self.space.add(spring)
+        if self.lock:
+            limits = {c.b: c for c in self.space.constraints if isinstance(c, pymunk.RotaryLimitJoint)}
+            for j, (lo, hi) in self.lock.items():
+                limits[self.bodies[j + 1]].min, limits[self.bodies[j + 1]].max = lo, hi
+
+    def _set_state(self, s):
+        if self.lock:
+            s = np.array(s, dtype=np.float64, copy=True)
+            n = self.n_joints
+            for j, (lo, hi) in self.lock.items():
+                s[3 + j] = min(max(s[3 + j], lo), hi)
+                if lo == hi:
+                    s[6 + n + j] = 0.0
+        super()._set_state(s)
 
 
 def record_episode(env: gym.Env, policy, path, max_steps: int = 1000, every: int = 2, fps: int = 30,

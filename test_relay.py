@@ -850,6 +850,42 @@ def test_humanoid_torso_assist_holds_the_pitch_and_switches_off():
         envs.PlanarHumanoid(torso_assist=-1.0)
 
 
+def test_humanoid_lock_holds_a_hinge_under_full_torque_and_frees_it_when_off():
+    def knee_after_full_torque(lock):  # right knee (hinge 1) driven at -1 (bending) for 0.4 s from standing
+        env = gym.make("RelayPlanarHumanoid-v0", lock=lock)
+        env.reset(seed=0)
+        a = np.zeros(10, np.float32)
+        a[1] = -1.0
+        q = []
+        for _ in range(50):
+            obs, *_ = env.step(a)
+            q.append(obs[3])
+        return np.array(q)
+    assert np.abs(knee_after_full_torque(("right_shin",))).max() < 0.02  # locked at the standing pose, q = 0
+    ranged = knee_after_full_torque({"right_shin": (-0.3, 0.0)})
+    assert ranged.min() > -0.35 and ranged.min() < -0.25  # bends as far as the range allows
+    assert knee_after_full_torque(()).min() < -1.0  # the real physics: it bends freely
+    env = envs.PlanarHumanoid(lock={"left_foot": (0.1, 0.1)})
+    env.reset(options={"state": np.zeros(26) + np.eye(26)[1] * 1.3 + np.eye(26)[8] * 0.5})  # left ankle q = 0.5
+    assert env.state[8] == pytest.approx(0.1)  # a start outside the range is clipped into it
+    for bad in (("torso",), ("knee",), {"right_shin": (0.1, 0.2)}, {"right_shin": (-0.1, -0.2)}, "right_shin"):
+        with pytest.raises(ValueError, match="lock"):
+            envs.PlanarHumanoid(lock=bad)
+
+
+def test_the_humanoid_lock_task_narrows_node_0s_hinges_only():
+    task = relay.get_task(str(HERE / "experiments" / "humanoid_lock.py"))
+    (lock, none) = (st.env_kwargs for st in task.subtasks)
+    assert task.mode == "manual" and task.switching == "any" and lock["lock"] and none == {}
+    assert task.subtasks[1].parent == 0 and np.all(task.subtasks[1].sigma >= task.subtasks[0].sigma)
+    env = task.make_env(**lock)  # node 0's physics: every narrowed start is clipped into its range
+    env.reset(options={"state": task.sample_states(task.subtasks[1].mu, task.subtasks[1].sigma, 1,
+                                                   np.random.default_rng(0))[0]})
+    for name, (lo, hi) in lock["lock"].items():
+        j = [link.name for link in envs.PlanarHumanoid.links].index(name) - 1
+        assert lo - 1e-9 <= env.unwrapped.state[3 + j] <= hi + 1e-9
+
+
 def test_an_episode_is_written_as_a_gif(tmp_path):
     pytest.importorskip("pygame")
     pytest.importorskip("PIL")
@@ -1037,7 +1073,8 @@ def run_script(script, *args):
 
 def test_every_experiment_script_says_how_to_run_it(capsys):
     import seeds
-    for main in (baselines.main, render.main, chains.main, seeds.parse_args):  # (seeds.main also installs a SIGTERM handler)
+    import humanoid_lock
+    for main in (baselines.main, render.main, chains.main, humanoid_lock.main, seeds.parse_args):  # (seeds.main also installs a SIGTERM handler)
         try:
             code = main(["--help"])
         except SystemExit as e:  # argparse's --help

@@ -1,0 +1,91 @@
+"""Humanoid walks (Appendix B.5) in MANUAL mode with a joint constraint that the free robot
+can return to, in place of relay.humanoid_task's torso-pitch assist:
+
+    python relay.py experiments/humanoid_lock.py --out runs/NAME --seed N      # train (the relay.py CLI)
+    python experiments/humanoid_lock.py runs/NAME [--seed N]                    # the graph, node 0, node 1 alone
+
+Subtask 0 (the root) learns to walk with the hinges in LOCK narrowed to a range
+(envs.PlanarHumanoid's `lock` option; node 0 still outputs their torques). Inside the range
+the physics is the unconstrained robot's, so node 0's policy works under the real physics as
+long as those joints stay inside it. Subtask 1 (parent 0) learns under the real physics, from
+standing with the narrowed joints disturbed out of their range, to bring them back in while
+staying up and relay to node 0's good zone. Execution: unconstrained physics, non-parent
+switching (task.switching = "any").
+
+Why a range and not a hinge locked at one angle (lo == hi, which `lock` also takes): a locked
+hinge has q_dot ~ 0 in all of node 0's data, so node 0's observation normaliser divides that
+entry by ~0.05 rad/s; under the real physics a joint moving at 1 rad/s is then ~20 std out, past
+the trust test of node 0's zone (Task.trust_z = 4) and clipped (obs_clip 10) at its policy's
+input, so node 1 could never hand over and node 0 would see noise.
+"""
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # `import relay` from any working directory
+import envs  # noqa: E402
+import relay  # noqa: E402
+
+# the narrowed hinges (rad, counter-clockwise child minus parent): the knees nearly straight, the
+# arms near hanging; see the module docstring
+LOCK = {"right_shin": (-0.5, 0.0), "left_shin": (-0.5, 0.0),
+        "right_upper_arm": (-0.2, 0.2), "left_upper_arm": (-0.2, 0.2),
+        "right_forearm": (0.0, 0.2), "left_forearm": (0.0, 0.2)}
+
+
+def lock_task(lock=LOCK, root_steps: int = 1_500_000, node_steps: int = 1_500_000, q_sigma: float = 0.5,
+              q_dot_sigma: float = 2.0, **overrides) -> relay.Task:
+    """The MANUAL humanoid with `lock` (envs.PlanarHumanoid's option) on for node 0 only; node 1
+    starts from rho_0 with the locked hinges' angle and velocity std raised to q_sigma, q_dot_sigma."""
+    cls = envs.PlanarHumanoid
+    task = relay.robot_task("humanoid-lock", "RelayPlanarHumanoid-v0", cls, "standing", switching="any",
+                            mode="manual", root_steps=root_steps, node_steps=node_steps, success_target=0.9,
+                            **overrides)
+    n = len(cls.links) - 1
+    locked = sorted(cls.lock_ranges(lock))
+    disturbed = task.sigma_rho0.copy()
+    disturbed[[3 + j for j in locked]] = q_sigma
+    disturbed[[6 + n + j for j in locked]] = q_dot_sigma
+    task.subtasks = [relay.Subtask(task.mu_rho0, task.sigma_rho0, None, {"lock": dict(lock)}),
+                     relay.Subtask(task.mu_rho0, disturbed, 0, {})]
+    return task
+
+
+def task() -> relay.Task:
+    return lock_task()
+
+
+def alone(folder: Path, seed: int = 0, n: int = 100) -> None:
+    """The graph saved in `folder`, and each node alone (re-parented to no parent, so nothing
+    hands over), from the fresh starts relay.py's summary uses (seed + 7), under the real physics."""
+    import dataclasses
+    t = task()
+    graph = relay.load_graph(t, Path(folder))
+    ev = relay.evaluate(t, graph, seed + 7, n)
+    rows = [("graph", ev)] + [(f"node {k} alone", relay.execute(t, [dataclasses.replace(node, parent=None)],
+                                                                ev.starts, seed + 7)) for k, node in enumerate(graph)]
+    for name, ro in rows:
+        m = {f"mean_{k}": float(np.mean([fn(o) for o in ro.obs])) for k, fn in t.measures.items()}
+        share = np.mean(np.concatenate([a[:-1] for a in ro.active]) != 0) if name == "graph" else None
+        print(f"{name:>12}: success {100 * ro.success.mean():3.0f}%, mean return {ro.returns.mean():7.1f}, "
+              f"mean time up {m['mean_time_up']:.2f} s, mean distance {m['mean_distance']:.2f} m"
+              + ("" if share is None else f", nodes other than 0 in control {100 * share:.0f}% of steps"))
+
+
+def main(argv=None) -> int:
+    p = relay._Parser(prog="humanoid_lock.py", description="A run folder of this task under the real physics: "
+                      "the graph, and each node alone, from the same 100 starts.")
+    p.add_argument("dir", type=Path, help="a run folder of python relay.py experiments/humanoid_lock.py")
+    p.add_argument("--seed", type=relay._count("--seed"), default=0, help="the run's seed (default 0)")
+    args = p.parse_args(argv)
+    try:
+        alone(args.dir, args.seed)
+    except relay.RelayError as e:
+        print(f"humanoid_lock.py: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
