@@ -1456,6 +1456,10 @@ def test_alg2_merges_the_second_chain_into_the_first_and_ends_it(tmp_path):
         relay.learn_relay_networks(task, tmp_path / "apart", seed=0, chains=2, resume=True, log=lambda *_: None)
     with pytest.raises(relay.RelayError, match="chain root"):
         relay.learn_relay_networks(task, tmp_path / "x", chains=3, log=lambda *_: None)
+    assert chains.main(["cartpole", str(tmp_path / "merge"), "--episodes", "2"]) == 0  # each chain from rho
+    rows = json.loads((tmp_path / "merge" / "chains.json").read_text())
+    assert [r["chain"] for r in rows] == [0, 1] and rows[1]["merged_into"] == graph[4].edge_of
+    assert rows[1]["entries"] == chains.chain_entries(graph, 1) and sum(rows[0]["direction"].values()) == 2
 
 
 def test_cli_chain_options_are_checked():
