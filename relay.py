@@ -3,7 +3,7 @@
 A hard motor skill is learned as a graph of small PPO policies: the root solves an easy version that
 starts near the goal; each next policy starts further away (Eq. 3 over its parent's value function)
 and is rewarded for reaching states that value function calls good, where control is handed over
-(Eq. 4). In the paper's order: Task, Alg. 3, Eq. 3, Eq. 4, PolicySearch, Alg. 1, MANUAL, Alg. 2,
+(Eq. 4). In this file's order: Task, Alg. 3, Eq. 3, Eq. 4, PolicySearch, Alg. 1, MANUAL, Alg. 2,
 execution; then checkpoints, the CLI and the tasks (Appendix B). Every V is in return units.
 """
 from __future__ import annotations
@@ -96,7 +96,7 @@ class Task:
     schedule: Schedule = field(default_factory=Schedule)
     subtasks: list[Subtask] | None = None  # MANUAL mode: the nodes, in training order
     mode: str = "auto"  # "auto": Alg. 1 with Eq. 3; "manual": train `subtasks`
-    switching: str = "parent"  # execution: "parent" (to the parent only), "any" (also non-parent), "max" (NR)
+    switching: str = "parent"  # execution: "parent" (to the parent only), "any" (also non-parent), "max" (NR's)
     alg2: Alg2 = field(default_factory=Alg2)
     measures: dict = field(default_factory=dict)  # name -> fn(episode observations (T+1, obs_dim)) -> float
 
@@ -149,7 +149,7 @@ def value(node: Node, obs: np.ndarray) -> np.ndarray:
 
 def in_zone(task: Task, node: Node, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The good zone {V_k(s) > V-bar_k} (B,) bool, and V_k (B,). V_k is known only where pi_k has been, so
-    outside are states that end a root's T_0 and (ours, the trust region) any obs entry > trust_z std out."""
+    outside are (ours) states that end a root's T_0 and (the trust region) any obs entry > trust_z std out."""
     v = value(node, obs)
     zone = (v > node.v_bar) & (np.abs(obs_z(node, obs)).max(-1) <= task.trust_z)
     if node.parent is None and task.root_termination is not None:
@@ -176,7 +176,7 @@ def best_split(v: np.ndarray, good: np.ndarray) -> float:
     return float(np.nextafter(v[0], -np.inf) if j == 0 else v[-1] if j == M else (v[j - 1] + v[j]) / 2)
 
 def compute_threshold(task: Task, graph: list[Node], k: int, seed: int) -> dict:
-    """Alg. 3 lines 3-13 for node k: M starts from 1.5 Sigma_k, rolled out under T_k, labelled by return."""
+    """Alg. 3 lines 3-13 for node k: M starts from 1.5 Sigma_k, rolled out (ours) under T_k, labelled by J_k."""
     node, rng = graph[k], np.random.default_rng(seed)
     starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.schedule.threshold_samples, rng)  # line 3
     ro = rollout_node(task, graph, k, starts, seed)  # line 4
@@ -247,7 +247,7 @@ def trust_constraint(task: Task, node: Node) -> Callable:
 
 def solve_eq3(task: Task, node: Node) -> tuple[np.ndarray, dict]:
     """Alg. 1 line 12: Eq. 3 from mu_k and the 7 zone states nearest mu_rho, under C(s) and the box; an
-    answer outside the zone's trust region is solved again inside it ("V_k(s) >= V-bar_k" means the zone)."""
+    answer outside `in_zone`'s trust region is solved again inside it (T_0 is not imposed)."""
     zone = node.zone if node.zone is not None and len(node.zone) else np.zeros((0, len(node.mu)))
     starts = np.vstack([node.mu[None], zone[np.argsort(np.sum(task.difference(zone, task.mu_rho) ** 2, axis=1))[:7]]])
     solve = functools.partial(next_mu_rho, value_of_state(task, node), node.v_bar, starts,
@@ -275,7 +275,7 @@ def relay_hook(task: Task, graph: list[Node], k: int):
     return hook
 
 def require_positive_bonus(parent: Node) -> None:
-    """Eq. 4's bonus alpha * V_parent must be a reward: with V-bar <= 0 it is a penalty, so the task is refused."""
+    """Ours: Eq. 4's bonus alpha * V_parent must be a reward; with V-bar <= 0 it is a penalty: refused."""
     if not parent.v_bar > 0:
         raise RelayError(f"Eq. 4's relay bonus alpha * V needs returns above 0, but V-bar of the parent node is "
                          f"{parent.v_bar:.3g}: shift the task's rewards up by a constant so that every step's "
@@ -359,8 +359,8 @@ def returns_to_go(rew: np.ndarray, tail: float, gamma: float) -> np.ndarray:
 def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: str, log=print,
                  on_update: Callable[[int], None] | None = None) -> None:
     """PPO on the last node under T_k and Eq. 4. Ours: its chain is checked from rho_k every node_eval_every
-    updates (done: two checks >= node_success), each check refits V_parent (`refit_parent`), and a node not
-    done keeps its best check's policy (keep-best: PPO runs peak and collapse) and its parent as then."""
+    updates (done: two checks >= node_success), each check refits V_parent (`refit_parent`), and the node
+    keeps the policy of its last check if done, else of its best (PPO runs peak and collapse), its parent as then."""
     k, node, sch = len(graph) - 1, graph[-1], task.schedule
     p = None if node.parent is None else graph[node.parent]
     # the parent's own regression data, so that fitting it to hand-over states keeps its own rho
@@ -385,7 +385,7 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
         starts = task.sample_states(node.mu, node.sigma, sch.node_eval_episodes, eval_rng)
         ro = execute(task, graph, starts, seed + 2, start_node=k, env_kwargs=node.env_kwargs)  # in its own physics
         rate = float(ro.success.mean())
-        last.update(rate=rate, update=info["update"], snap=(snapshot(node), p and snapshot(p)),
+        last.update(rate=rate, update=info["update"], snap=(snapshot(node), snapshot(p) if p else None),
                     streak=last["streak"] + 1 if rate >= sch.node_success else 0)
         log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%")
         if rate > best["rate"]:
@@ -398,7 +398,7 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
     finally:
         ppo.close()
     node.samples, node.done = ppo.samples, last["streak"] >= 2
-    kept = last if node.done and last["update"] == last["final"] else best
+    kept = last if node.done else best
     if kept["snap"] is not None:  # keep-best: the policy of check `kept`, and its parent as that check saw it
         restore(node, kept["snap"][0])
         if p is not None:
@@ -435,10 +435,9 @@ def handover_targets(task: Task, graph: list[Node], k: int, ro: Rollouts) -> tup
         t = int(tf[0])
         out = np.flatnonzero(act[t:len(rew)] != p)
         end = t + int(out[0]) if len(out) else len(rew)
-        # p handed over in turn: the Eq. 4 bonus; cut by the time limit or a non-parent switch: bootstrap
-        tail = (task.alpha * float(value(graph[pp], obs[end:end + 1])[0]) if len(out) and pp is not None
-                and act[end] == pp else gamma * float(value(graph[p], obs[end:end + 1])[0])
-                if len(out) or not failed else 0.0)
+        handed_on = len(out) and pp is not None and act[end] == pp  # p handed over in turn: its Eq. 4 bonus
+        tail = (task.alpha * float(value(graph[pp], obs[end:end + 1])[0]) if handed_on else 0.0 if failed and not
+                len(out) else gamma * float(value(graph[p], obs[end:end + 1])[0]))  # else cut: bootstrap
         X.append(obs[t:end])
         Y.append(returns_to_go(rew[t:end], tail, gamma))
     return np.concatenate(X), np.concatenate(Y)
@@ -476,7 +475,8 @@ class Training:
         mu, info = solve_eq3(self.task, node)
         self.log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{len(self.graph)} = {np.round(mu, 3).tolist()}  V_{k} = "
                  f"{info['v']:.1f} (V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}"
-                 + (f" (re-solved inside the trust region, trust_z {self.task.trust_z:g})" * info["trust_resolved"]))
+                 + (f" (re-solved inside the trust region, trust_z {self.task.trust_z:g})"
+                    if info["trust_resolved"] else ""))
         return mu
 
 @one_torch_thread
@@ -503,7 +503,7 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
     out.mkdir(parents=True, exist_ok=True)
     run = Training(task, out, seed, log, mode, curve, merge if chains is not None else None, graph)
     if mode == "manual":
-        return learn_manual(run, max_nodes or len(task.subtasks))
+        return learn_manual(run, min(max_nodes or len(task.subtasks), len(task.subtasks)))
     if chains is not None:
         return learn_multi_relay_networks(run, chains, max_nodes or task.schedule.max_nodes)
     return alg1(run, max_nodes or task.schedule.max_nodes)
@@ -525,7 +525,7 @@ def alg1(run: Training, max_nodes: int) -> list[Node]:
     return graph
 
 def learn_manual(run: Training, max_nodes: int) -> list[Node]:
-    """MANUAL (paper, Sec. 5): Alg. 1's loop with node k's rho_k, parent, env and budget from subtasks[k]."""
+    """MANUAL (paper, Sec. 4.2): Alg. 1's loop with node k's rho_k, parent, env and budget from subtasks[k]."""
     task, graph = run.task, run.graph
     while not graph or not (run.check(list(range(len(graph))), "graph") >= task.schedule.success_target  # line 10
                             or len(graph) >= max_nodes):
@@ -635,9 +635,9 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, env_
         active, ended, bonus = rule(obs, active)
         ended &= stepped & ~failed  # a failure pays no relay bonus
         for i in np.flatnonzero(ended):
-            disc[i] += gamma ** t * bonus[i]  # Eq. 4: alpha gamma^t_f V_parent(s_tf)
+            disc[i] += gamma ** t * bonus[i]  # Eq. 4: alpha gamma^t V_parent(s_tf), t the step reaching s_tf
             rew_hist[i][-1] += bonus[i]
-        failed, handed = (failed | ended, handed) if ends_fail else (failed, handed | ended)  # T_0 ends: failures
+        failed, handed = failed | (ended & ends_fail), handed | (ended & (not ends_fail))  # T_0 ends: failures
         env_end |= ended
         for i in np.flatnonzero(stepped):
             obs_hist[i].append(obs[i].copy())
@@ -663,7 +663,7 @@ def execute(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_
         raise RelayError(f"task.switching must be 'parent', 'any' or 'max' and task.alg2.edge_choice 'value' or "
                          f"'random', got {task.switching!r} and {task.alg2.edge_choice!r}")
     rng = np.random.default_rng(seed)  # Alg. 2's random edge choice
-    allowed = np.isin(np.arange(len(graph)), np.arange(len(graph)) if among is None else list(among))
+    allowed = np.ones(len(graph), bool) if among is None else np.isin(np.arange(len(graph)), list(among))
     ks = np.flatnonzero(allowed)
     def first(obs):  # start_node, or the node of highest V (a merged node then picks its edge)
         active = np.full(len(obs), start_node) if start_node is not None else _choose_edge(task, graph, ks[np.argmax(
@@ -713,16 +713,16 @@ def _hand_over(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarra
 def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray, rng: np.random.Generator,
             allowed: np.ndarray) -> np.ndarray:
     """task.switching: "parent": hand over while V_parent(s) > V-bar_parent; "any" (the paper's non-parent
-    switching): also, where the state has left the active node's zone, to the node of highest V(s), then
-    to parents again; "max" (the NR baseline): the node of highest V(s), at every step."""
+    switching): also, where (ours) the state has left the active node's zone, to the allowed node of highest
+    V(s), then to parents again; "max" (NR's execution): the allowed node of highest V(s), every step."""
     active = _hand_over(task, graph, active, obs, rng, allowed)
     if task.switching == "any" and len(graph) > 1:
         zone, v = (np.stack(z) for z in zip(*(in_zone(task, n, obs) for n in graph)))  # (K, B)
         left = ~zone[active, np.arange(len(obs))]
-        active[left] = np.argmax(v[:, left], axis=0)
+        active[left] = np.argmax(np.where(allowed[:, None], v[:, left], -np.inf), axis=0)
         active = _hand_over(task, graph, active, obs, rng, allowed)
     elif task.switching == "max":
-        active = np.argmax(np.stack([value(n, obs) for n in graph]), axis=0)
+        active = np.argmax(np.where(allowed[:, None], np.stack([value(n, obs) for n in graph]), -np.inf), axis=0)
     return active
 
 # ---- Checkpoints: graph.json (nodes, edges, thresholds) + node_k.pt (pi_k, V_k) --------
@@ -834,7 +834,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_count("--seed"), default=0, help="random seed (default 0)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its last finished node")
     p.add_argument("--evaluate", type=Path, metavar="DIR", help="re-evaluate the graph saved in DIR, no training")
-    p.add_argument("--episodes", type=_count("--episodes"), help="evaluation rollouts (default 100)")
+    p.add_argument("--episodes", type=_count("--episodes"), help="rollouts from rho of Alg. 1's checks and the "
+                   "final evaluation (default 100)")
     p.add_argument("--max-nodes", type=_count("--max-nodes"), help="stop Alg. 1 after this many nodes")
     p.add_argument("--mode", choices=["auto", "manual"], help="Alg. 1 with Eq. 3, or the task's subtasks (MANUAL)")
     p.add_argument("--chains", type=_count("--chains"), help="Alg. 2: this many chains from the task's chain roots")

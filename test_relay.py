@@ -949,8 +949,8 @@ def test_manual_mode_trains_the_listed_subtasks_under_their_env_options(tmp_path
     task = small_task(make_env=make_env, success_target=2.0, subtasks=[
         relay.Subtask(np.zeros(4), np.full(4, 0.1), None, {"tag": "root"}, steps=128),
         relay.Subtask(child_mu, np.full(4, 0.2), 0, {"tag": "child"})])
-    graph = relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda *_: None, mode="manual")
-    assert len(graph) == 2 and graph[1].parent == 0
+    graph = relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda *_: None, mode="manual", max_nodes=5)
+    assert len(graph) == 2 and graph[1].parent == 0  # the listed subtasks, however many nodes are allowed
     np.testing.assert_array_equal(graph[1].mu, child_mu)  # rho_1 as listed, not from Eq. 3
     assert graph[0].samples == 128 and graph[0].env_kwargs == {"tag": "root"}
     assert {"tag": "child"} in made and {} in made  # trained in its own env; the graph evaluated in the original
