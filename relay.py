@@ -962,6 +962,8 @@ def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
         obs_of_state=cls.observation_of_state, constraint=cls.resting_constraint, valid_state=cls.valid_state,
         mu_rho=starts[start], sigma_rho=per_entry(*[0.005] * 6), mu_rho0=starts["standing"], sigma_rho0=wider,
         sigma_node=per_entry(0.0, 0.2, 0.2, 0.3, 1.0, 1.0),
+        # gamma 0.998: V looks ~500 steps (4 s) ahead, not ~1 s; a robot can fall seconds after a hand-over
+        ppo=PPOConfig(gamma=0.998),
         state_low=np.array([0.0, 0.0, -math.pi, *q_lo, -3.0, -3.0, -10.0, *[-15.0] * n]),
         state_high=np.array([0.0, 2.0, math.pi, *q_hi, 3.0, 3.0, 10.0, *[15.0] * n]),
         root_termination=lambda obs: cls.root_failed(np.hstack([np.zeros((len(obs), 1)), obs])),
@@ -986,9 +988,7 @@ TASKS: dict[str, Callable[[], Task]] = {
     "cartpole": cartpole_task,
     "hopper": lambda: robot_task("hopper", "RelayHopper-v0", envs.Hopper, "supine"),
     "walker-push": lambda: robot_task("walker-push", "RelayWalker2D-v0", envs.Walker2D, "pushed", success_target=0.9),
-    # gamma 0.998: V looks ~4 s ahead, not ~1 s; a walker can fall seconds after a hand-over
-    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7,
-                                 ppo=PPOConfig(gamma=0.998)),
+    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7),
     "humanoid": humanoid_task,
 }
 
