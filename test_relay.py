@@ -1689,6 +1689,17 @@ def test_the_readme_states_the_node_bars_the_tasks_use():
     assert "the robots 0.8" in bullet
 
 
+
+@pytest.mark.parametrize("name", sorted(relay.TASKS))
+def test_every_tasks_value_looks_at_least_two_seconds_ahead(name):
+    # V_k decides hand-overs (Eq. 4, execution); it sees ~1 / (1 - gamma) steps ahead. A robot that
+    # falls 1-4 s after a hand-over looked good to a V with gamma 0.99 (0.8 s at dt 0.008 s)
+    task = relay.TASKS[name]()
+    env = task.make_env()
+    horizon = env.unwrapped.dt / (1.0 - task.ppo.gamma)
+    env.close()
+    assert horizon >= 2.0 - 1e-9, f"{name}: V's horizon {horizon:.2f} s"
+
 # ------------------------------------------------------------------ seed sweeps (experiments/seeds.py): real subprocesses
 SEEDS = HERE / "experiments" / "seeds.py"
 TINY_SWEEP_TASK = TINY_TASK_BASE + "\ndef task():\n    return tiny()\n"
