@@ -1057,6 +1057,10 @@ def test_a_get_up_succeeds_once_the_torso_stays_up_for_settle_seconds_and_never_
     up_late = lying.copy()
     up_late[900:, 0] = 1.2  # up only for the last 0.8 s: 0.8 m forward
     assert not success(up_late, False)
+    flip = up_for_good.copy()
+    flip[:300, 0] = 1.2
+    flip[9:55, 0], flip[9:55, 1] = 0.3, 3.0  # pushed: up, then over on its back within 0.07 s, up again at 0.44 s
+    assert not success(flip, False)
 
 
 def test_a_nodes_checks_judge_by_the_tasks_success():
