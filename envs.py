@@ -494,20 +494,16 @@ class PlanarRobot(PygameView, gym.Env):
         return float((ends - starts).max(initial=0) * cls.dt)
 
     @classmethod
-    def success_rule(cls, min_distance: float = 1.0, settle: float = 0.2):
+    def success_rule(cls, min_distance: float = 1.0):
         """(obs, failed) -> bool, the getting-up and push tasks' success: the torso gets up, never
         leaves the bounds again (it does not fall), the episode runs to the time limit, and the
-        torso moves at least `min_distance` m forward from the moment it was up. That moment is the
-        start of the first stretch inside the bounds that lasts `settle` s (or to the end): a swing
-        through the bounds for less, on the way up or at a start just inside them, is not yet up."""
-        n_settle = int(round(settle / cls.dt))
+        torso moves at least `min_distance` m forward from the moment it was first up."""
         def success(obs: np.ndarray, failed: bool) -> bool:
             up = cls.up(obs)
-            starts, ends = up_stretches(up)
-            settled = starts[(ends - starts >= n_settle) | (ends == len(up))]
-            if failed or not len(settled):
+            starts = up_stretches(up)[0]
+            if failed or not len(starts):
                 return False
-            i = int(settled[0])  # the moment it was up
+            i = int(starts[0])  # the moment it was up
             return bool(up[i:].all()) and cls.forward_distance(obs[i:]) >= min_distance
         return success
 

@@ -1037,7 +1037,7 @@ def test_robot_success_needs_getting_up_not_falling_and_moving_forward():
     assert task.measures["time_up"](passes) == pytest.approx(501 * dt)
 
 
-def test_a_get_up_succeeds_once_the_torso_stays_up_for_settle_seconds_and_never_falls_after():
+def test_a_get_up_succeeds_only_if_the_torso_stays_up_from_the_first_time_it_is_up():
     cls = envs.Walker2D
     success, T, i_xdot = cls.success_rule(), 1001, len(cls.links) + 1
     lying = np.zeros((T, 17))
@@ -1046,14 +1046,8 @@ def test_a_get_up_succeeds_once_the_torso_stays_up_for_settle_seconds_and_never_
     up_for_good[300:, 0] = 1.2  # gets up at 2.4 s and walks 5.6 m
     assert success(up_for_good, False) and not success(up_for_good, True) and not success(lying, False)
     swing = up_for_good.copy()
-    swing[200:210, 0] = 1.2  # through the bounds for 0.08 s first, then down again: not yet up
-    assert success(swing, False) and not cls.success_rule(settle=0.0)(swing, False)
-    stood_fell = up_for_good.copy()
-    stood_fell[200:240, 0] = 1.2  # 0.32 s up, then down again: up, then a fall
-    assert not success(stood_fell, False)
-    falls = up_for_good.copy()
-    falls[700:, 0] = 0.2  # up for good at 2.4 s, down at 5.6 s
-    assert not success(falls, False)
+    swing[200:210, 0] = 1.2  # through the bounds for 0.08 s first, then down again: a fall
+    assert not success(swing, False)
     up_late = lying.copy()
     up_late[900:, 0] = 1.2  # up only for the last 0.8 s: 0.8 m forward
     assert not success(up_late, False)
