@@ -1693,7 +1693,6 @@ def test_the_readme_states_the_node_bars_the_tasks_use():
     assert "the robots 0.8" in bullet
 
 
-
 @pytest.mark.parametrize("name", sorted(relay.TASKS))
 def test_every_tasks_value_looks_at_least_two_seconds_ahead(name):
     # V_k decides hand-overs (Eq. 4, execution); it sees ~1 / (1 - gamma) steps ahead. A robot that
@@ -1703,6 +1702,7 @@ def test_every_tasks_value_looks_at_least_two_seconds_ahead(name):
     horizon = env.unwrapped.dt / (1.0 - task.ppo.gamma)
     env.close()
     assert horizon >= 2.0 - 1e-9, f"{name}: V's horizon {horizon:.2f} s"
+
 
 # ------------------------------------------------------------------ seed sweeps (experiments/seeds.py): real subprocesses
 SEEDS = HERE / "experiments" / "seeds.py"
