@@ -288,10 +288,12 @@ class PlanarRobot(PygameView, gym.Env):
     root_angle = 0.8  # ... and of |theta| (rad)
     push_speed: float | None = None  # if set, a "pushed" start: standing, moving at this x_dot (m/s)
 
-    def __init__(self, render_mode: str | None = None, root_termination: bool = False):
+    def __init__(self, render_mode: str | None = None, root_termination: bool = False,
+                 fall_termination: bool = False):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.render_mode, self.root_termination = render_mode, root_termination
+        self.fall_termination, self._was_up = fall_termination, False
         self.n_joints = len(self.links) - 1
         act = np.ones(self.n_joints, np.float32)
         self.action_space = spaces.Box(-act, act, dtype=np.float32)
@@ -429,6 +431,7 @@ class PlanarRobot(PygameView, gym.Env):
             s = starts[name] + self.np_random.uniform(-0.005, 0.005, len(self.state))  # Gym's reset noise
         self._build()  # a fresh space: no contact or solver state survives an episode
         self._set_state(s)
+        self._was_up = bool(self.up(self._obs()[None])[0])
         return self._obs(), {}
 
     def _obs(self):
@@ -456,6 +459,9 @@ class PlanarRobot(PygameView, gym.Env):
         reward = x_dot - 1e-3 * float(a @ a) + 1.0 / (1.0 + abs(theta)) + self.alive_bonus
         broken = not np.abs(s).max() <= 1e3  # always-on failure (NaN compares False too)
         terminated = broken or (self.root_termination and self.root_failed(s))
+        up = bool(self.up(s[None, 1:])[0])
+        terminated |= self.fall_termination and self._was_up and not up  # fallen: success_rule's failure
+        self._was_up |= up
         if broken:
             s = np.nan_to_num(s, nan=0.0, posinf=1e3, neginf=-1e3)
         if self.render_mode == "human":
@@ -603,10 +609,14 @@ class Hopper(PlanarRobot):
     ## Episode End
     Terminated if the simulation blows up (non-finite or |state| > 1e3). With
     `root_termination=True` also when the torso height leaves (0.7, 1.8) m or |theta| >= 0.8
-    rad (the paper's root node). Truncated at 1000 steps by the registered time limit.
+    rad (the paper's root node). With `fall_termination=True` also once the torso, having
+    been up (height above 0.7 m, |theta| < 0.8 rad), is no longer up: it has fallen, and
+    `success_rule` can no longer hold (Gym's `terminate_when_unhealthy`, from the first up).
+    Truncated at 1000 steps by the registered time limit.
 
     ## Arguments
-    `gymnasium.make("RelayHopper-v0", render_mode=None, root_termination=False)`.
+    `gymnasium.make("RelayHopper-v0", render_mode=None, root_termination=False,
+    fall_termination=False)`.
 
     ## Version History
     v0: first version. Masses from MuJoCo Hopper-v5 (3.665, 4.058, 2.781, 5.316 kg); joint
@@ -662,10 +672,15 @@ class Walker2D(PlanarRobot):
 
     ## Episode End
     Terminated if the simulation blows up. With `root_termination=True` also when the torso
-    height leaves (0.8, 2.0) m or |theta| >= 1 rad (the paper's root node). Truncated at 1000 steps.
+    height leaves (0.8, 2.0) m or |theta| >= 1 rad (the paper's root node). With
+    `fall_termination=True` also once the torso, having been up (height above 0.8 m, |theta| < 1
+    rad), is no longer up: it has fallen, and `success_rule` can no longer hold (Gym's
+    `terminate_when_unhealthy`, from the first up).
+    Truncated at 1000 steps.
 
     ## Arguments
-    `gymnasium.make("RelayWalker2D-v0", render_mode=None, root_termination=False)`.
+    `gymnasium.make("RelayWalker2D-v0", render_mode=None, root_termination=False,
+    fall_termination=False)`.
 
     ## Version History
     v0: first version. Masses from MuJoCo Walker2d-v5 (torso 3.534, thigh 3.927, leg 2.714, foot
@@ -727,13 +742,17 @@ class PlanarHumanoid(PlanarRobot):
 
     ## Episode End
     Terminated if the simulation blows up. With `root_termination=True` also when the torso
-    centre height leaves (0.9, 2.0) m or |theta| >= 1 rad. Truncated at 1000 steps.
+    centre height leaves (0.9, 2.0) m or |theta| >= 1 rad. With `fall_termination=True` also
+    once the torso, having been up (height above 0.9 m, |theta| < 1 rad), is no longer up: it
+    has fallen, and `success_rule` can no longer hold (Gym's `terminate_when_unhealthy`, from
+    the first up).
+    Truncated at 1000 steps.
 
     ## Arguments
     `gymnasium.make("RelayPlanarHumanoid-v0", render_mode=None, root_termination=False,
-    torso_assist=0.0, lock=())`. `lock` narrows hinges, each named by its child link (right_thigh
-    = right hip, right_shin = knee, right_foot = ankle, right_upper_arm = shoulder, right_forearm
-    = elbow; left_ alike): a sequence of names locks each at the standing pose (q = 0), a mapping
+    fall_termination=False, torso_assist=0.0, lock=())`. `lock` narrows hinges, each named by its
+    child link (right_thigh = right hip, right_shin = knee, right_foot = ankle, right_upper_arm =
+    shoulder, right_forearm = elbow; left_ alike): a sequence of names locks each at the standing pose (q = 0), a mapping
     name -> (lo, hi) rad limits it to that range inside its own limits (lo == hi: locked at lo).
     The motor torque still acts (a lock takes it up); starts are clipped into the ranges (a
     locked hinge starts at rest). Inside the ranges the physics is the unconstrained robot's.
@@ -747,13 +766,13 @@ class PlanarHumanoid(PlanarRobot):
     root_height = (0.9, 2.0)
     root_angle = 1.0
 
-    def __init__(self, render_mode: str | None = None, root_termination: bool = False, torso_assist: float = 0.0,
-                 lock=()):
+    def __init__(self, render_mode: str | None = None, root_termination: bool = False,
+                 fall_termination: bool = False, torso_assist: float = 0.0, lock=()):
         if torso_assist < 0:
             raise ValueError(f"torso_assist must be >= 0 (N m/rad), got {torso_assist}")
         self.torso_assist = float(torso_assist)
         self.lock = self.lock_ranges(lock)
-        super().__init__(render_mode, root_termination)
+        super().__init__(render_mode, root_termination, fall_termination)
 
     @classmethod
     def lock_ranges(cls, lock) -> dict:

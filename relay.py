@@ -958,7 +958,8 @@ def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
         return np.array([0.0, y, theta, *[q] * n, v, v, omega, *[q_dot] * n])
     wider, lean = per_entry(0.0, 0.1, 0.1, 0.2, 0.5, 0.5), per_entry(0.0, 0.15, 0.0, 0.0, 0.0, 0.0)
     return configured(Task(
-        name=name, make_env=lambda **kw: gym.make(env_id, disable_env_checker=True, **kw),
+        # T, every node (ours): a fall once up ends the episode; it is the success rule's failure
+        name=name, make_env=lambda **kw: gym.make(env_id, disable_env_checker=True, fall_termination=True, **kw),
         obs_of_state=cls.observation_of_state, constraint=cls.resting_constraint, valid_state=cls.valid_state,
         mu_rho=starts[start], sigma_rho=per_entry(*[0.005] * 6), mu_rho0=starts["standing"], sigma_rho0=wider,
         sigma_node=per_entry(0.0, 0.2, 0.2, 0.3, 1.0, 1.0),

@@ -827,6 +827,24 @@ def test_walker_push_start_moves_backwards():
     assert env.unwrapped.state[0] < x0 - 0.05
 
 
+@pytest.mark.parametrize("name", ["hopper", "walker-push", "walker", "humanoid"])
+def test_every_robot_tasks_episode_ends_at_its_first_fall_once_up_and_not_while_it_lies_before(name):
+    task = relay.get_task(name)
+    cls = type(task.make_env().unwrapped)
+    for start in ["pushed" if name == "walker-push" else "standing"] + (["supine"] if name != "humanoid" else []):
+        for env, ends_at_fall in ((task.make_env(), True), (gym.make(task.make_env().spec.id), False)):  # default off
+            obs, _ = env.reset(seed=0, options={"start": start})
+            ups, term, trunc = [cls.up(obs[None])[0]], False, False
+            while not (term or trunc):
+                obs, _, term, trunc, _ = env.step(np.zeros(env.action_space.shape, np.float32))
+                ups.append(cls.up(obs[None])[0])
+            ups = np.array(ups)
+            if ends_at_fall and ups[0]:  # no torque: it falls; that step is the last
+                assert term and not ups[-1] and ups[:-1].all() and len(ups) < 200
+            else:  # lying from the start (never up), or the env's default: on to the time limit
+                assert trunc and not term and len(ups) == 1001 and not ups[-1]
+
+
 @robots
 def test_robot_renders_rgb_array(env_id, cls):
     pytest.importorskip("pygame")
