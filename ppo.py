@@ -253,7 +253,7 @@ class PPO:
             z_b[t], act_b[t], logp_b[t], val_b[t] = z.numpy(), a_np, logp.numpy(), v.numpy()
             rew_b[t], done_b[t] = scaled, done
             for i in np.flatnonzero(done):
-                finished.append((self.ep_ret[i], self.ep_len[i], bool(hooked[i])))
+                finished.append((self.ep_ret[i], self.ep_len[i], bool(hooked[i]), bool(term[i])))
                 self.ep_ret[i], self.ep_len[i], self.disc_ret[i] = 0.0, 0, 0.0
                 next_obs[i] = self.envs[i].reset()[0]
             self.obs = next_obs
@@ -319,7 +319,8 @@ class PPO:
             info.update(update=u + 1, n_updates=n_updates, samples=self.samples,
                         steps_per_s=per_update / (time.perf_counter() - t0),
                         mean_return=float(np.mean([f[0] for f in recent])) if recent else float("nan"),
-                        hook_end_rate=float(np.mean([f[2] for f in recent])) if recent else float("nan"))
+                        hook_end_rate=float(np.mean([f[2] for f in recent])) if recent else float("nan"),
+                        end_rate=float(np.mean([f[3] for f in recent])) if recent else float("nan"))
             if callback is not None and callback(info):
                 break
         return self

@@ -367,7 +367,8 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
     parent_data = None if p is None else [regression_data(task, graph, node.parent, seed + 6)]
     fns = [lambda: StartFrom(task.make_env(**node.env_kwargs), task, node.mu, node.sigma)] * task.ppo.n_envs
     ppo = PPO(fns, task.ppo, agent=node.agent, step_hook=relay_hook(task, graph, k), seed=seed)
-    ended_by = "hand-over" if p is not None else "T0-end" if task.root_termination is not None else ""
+    ended_by = (("hand-over", "hook_end_rate") if p is not None else ("T0/T-end", "end_rate")
+                if task.root_termination is not None else None)  # what ends node k's episodes, its rate in info
     rho_name, eval_rng = f"rho_{k}" if ended_by else "rho", np.random.default_rng(seed + 1)
     best = {"rate": -1.0, "update": 0, "snap": None}  # the best-checked policy so far
     last = {"rate": -1.0, "update": -1, "snap": None, "streak": 0, "final": 0}  # the last check; the last update
@@ -376,7 +377,7 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
             on_update(info["samples"])
         last["final"] = info["update"]
         line = (f"[{label}] update {info['update']:3d}/{info['n_updates']}  samples {info['samples']:8,d}  return "
-                f"{info['mean_return']:10.1f}  " + (f"{ended_by:>9} {100 * info['hook_end_rate']:5.1f}%  " if ended_by
+                f"{info['mean_return']:10.1f}  " + (f"{ended_by[0]:>9} {100 * info[ended_by[1]]:5.1f}%  " if ended_by
                                                     else "") + f"{info['steps_per_s']:6.0f} steps/s")
         if info["update"] % sch.node_eval_every:
             if info["update"] % 5 == 0:
