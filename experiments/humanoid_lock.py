@@ -3,6 +3,8 @@ can return to, in place of relay.humanoid_task's torso-pitch assist:
 
     python relay.py experiments/humanoid_lock.py --out runs/NAME --seed N      # train (the relay.py CLI)
     python experiments/humanoid_lock.py runs/NAME [--seed N]                    # the graph, node 0, node 1 alone
+    python relay.py experiments/humanoid_lock.py:arms --out runs/NAME --seed N # only the arms narrowed
+    python experiments/humanoid_lock.py runs/NAME --task arms [--seed N]
 
 Subtask 0 (the root) learns to walk with the hinges in LOCK narrowed to a range
 (envs.PlanarHumanoid's `lock` option; node 0 still outputs their torques). Inside the range
@@ -32,6 +34,9 @@ import relay  # noqa: E402
 LOCK = {"right_shin": (-0.5, 0.0), "left_shin": (-0.5, 0.0),
         "right_upper_arm": (-0.2, 0.2), "left_upper_arm": (-0.2, 0.2),
         "right_forearm": (0.0, 0.2), "left_forearm": (0.0, 0.2)}
+# the arms alone: a walking gait does not need them, so node 0 has no stop to lean on that it uses
+# for walking, and under the real physics they are the coordinates node 1 brings back
+ARMS = {name: r for name, r in LOCK.items() if "arm" in name}
 
 
 def lock_task(lock=LOCK, root_steps: int = 1_500_000, node_steps: int = 1_500_000, q_sigma: float = 0.5,
@@ -56,11 +61,15 @@ def task() -> relay.Task:
     return lock_task()
 
 
-def alone(folder: Path, seed: int = 0, n: int = 100) -> None:
+def arms() -> relay.Task:
+    return lock_task(ARMS)
+
+
+def alone(folder: Path, seed: int = 0, n: int = 100, name: str = "task") -> None:
     """The graph saved in `folder`, and each node alone (re-parented to no parent, so nothing
     hands over), from the fresh starts relay.py's summary uses (seed + 7), under the real physics."""
     import dataclasses
-    t = task()
+    t = {"task": task, "arms": arms}[name]()
     graph = relay.load_graph(t, Path(folder))
     ev = relay.evaluate(t, graph, seed + 7, n)
     rows = [("graph", ev)] + [(f"node {k} alone", relay.execute(t, [dataclasses.replace(node, parent=None)],
@@ -78,9 +87,10 @@ def main(argv=None) -> int:
                       "the graph, and each node alone, from the same 100 starts.")
     p.add_argument("dir", type=Path, help="a run folder of python relay.py experiments/humanoid_lock.py")
     p.add_argument("--seed", type=relay._count("--seed"), default=0, help="the run's seed (default 0)")
+    p.add_argument("--task", choices=["task", "arms"], default="task", help="the Task the run trained (default task)")
     args = p.parse_args(argv)
     try:
-        alone(args.dir, args.seed)
+        alone(args.dir, args.seed, name=args.task)
     except relay.RelayError as e:
         print(f"humanoid_lock.py: error: {e}", file=sys.stderr)
         return 2
