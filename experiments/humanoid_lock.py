@@ -76,12 +76,14 @@ def alone(folder: Path, seed: int = 0, n: int = 100, name: str = "task") -> None
                                                                 ev.starts, seed + 7)) for k, node in enumerate(graph)]
     for name, ro in rows:
         m = {f"mean_{k}": float(np.mean([fn(o) for o in ro.obs])) for k, fn in t.measures.items()}
-        share = np.mean(np.concatenate([a[:-1] for a in ro.active]) != 0)  # a[t]: the node that acts at step t
-        switches = [np.count_nonzero(np.diff(a[:-1])) for a in ro.active]
+        control = ""
+        if name == "graph":
+            acting = [a[:-1] for a in ro.active]  # a[t]: the node that acts at step t
+            switches = [np.count_nonzero(np.diff(a)) for a in acting]
+            control = (f", nodes other than 0 in control {100 * np.mean(np.concatenate(acting) != 0):.0f}% of steps, "
+                       f"control switched {np.mean(switches):.1f} times per episode (most {max(switches)})")
         print(f"{name:>12}: success {100 * ro.success.mean():3.0f}%, mean return {ro.returns.mean():7.1f}, "
-              f"mean time up {m['mean_time_up']:.2f} s, mean distance {m['mean_distance']:.2f} m"
-              + (f", nodes other than 0 in control {100 * share:.0f}% of steps, control switched "
-                 f"{np.mean(switches):.1f} times per episode (most {max(switches)})" if name == "graph" else ""))
+              f"mean time up {m['mean_time_up']:.2f} s, mean distance {m['mean_distance']:.2f} m" + control)
 
 
 def main(argv=None) -> int:
