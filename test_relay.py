@@ -26,6 +26,7 @@ import relay
 sys.path.insert(0, str(Path(__file__).parent / "experiments"))
 import baselines  # noqa: E402  (the paper's experiments, beside the method)
 import chains  # noqa: E402
+import failures  # noqa: E402
 import render  # noqa: E402
 from ppo import PPO, Agent, NonFiniteError, PPOConfig, clip_grad_norm, fit_value, gae
 
@@ -670,6 +671,24 @@ def test_a_task_for_a_gymnasium_env_we_did_not_write(tmp_path):
     assert [len(r) for r in ev.rewards] == [200, 200]  # Pendulum-v1's own time limit
     assert all(0.0 <= r.min() and r.max() <= 1.0 for r in ev.rewards)  # the task's reward, shifted to [0, 1]
     np.testing.assert_allclose(np.hypot(ev.obs[0][:, 0], ev.obs[0][:, 1]), 1.0, atol=1e-5)  # [cos, sin, theta_dot]
+
+
+def test_failure_report_puts_each_failed_episode_under_the_node_in_control_at_its_end():
+    # success judged on the start alone (cart starts at x > 0), so about half the episodes fail
+    task = small_task(limit=30, sigma_rho=np.array([0.3, 0.05, 0.05, 0.05]),
+                      success=lambda obs, failed: bool(obs[0, 0] > 0))
+    graph = two_node_graph(task, v_bar=50.0)
+    r = failures.failure_report(task, graph, seed=3, n=16)
+    ro = relay.evaluate(task, graph, 3, 16)  # the same starts, independently
+    ended = [int(a[-1]) for a, ok in zip(ro.active, ro.success) if not ok]
+    assert 0 < len(ended) < 16 and r["failed_under"] == np.bincount(ended, minlength=2).tolist()
+    for k, row in enumerate(r["nodes"]):
+        for name, want in (("failed", False), ("succeeded", True)):
+            got = [i for i in range(16) if ro.success[i] == want and (ro.active[i] == k).any()]
+            assert row[name]["episodes"] == len(got)
+            if got:  # V_k at the first step node k was in control
+                v = [relay.value(graph[k], ro.obs[i][np.argmax(ro.active[i] == k)][None])[0] for i in got]
+                np.testing.assert_allclose(row[name]["v_quartiles"][1], np.median(v), rtol=1e-3)
 
 
 def test_rollout_plot_is_written(tmp_path):

@@ -1,0 +1,82 @@
+"""Where a trained graph fails: its rollouts from rho, split by outcome, with the hand-overs.
+
+    python experiments/failures.py TASK DIR [--seed N] [--episodes N]
+
+For the graph saved in DIR (relay.py's run folder), the same fresh starts from the original rho
+as `relay.py --evaluate DIR` (seed N + 7). It prints which node was in control at each failed
+episode's end, and for every node that is handed control, the value V_k at the state it was
+handed (its first step in control) and how long it then kept control, for the failed and the
+successful episodes apart. A node whose failures start at the same V_k as its successes fails
+from states its threshold V-bar_k cannot tell apart (Alg. 3's classifier), so a better threshold
+would not help there; a node whose failures start at lower V_k would be helped by a higher one.
+Writes DIR/failures.json.
+"""
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # `import relay` from any working directory
+import relay  # noqa: E402
+from relay import RelayError  # noqa: E402
+
+
+def handed_to(ro: relay.Rollouts, i: int, k: int):
+    """(V_k's step index, steps in control) of node k's first stretch in episode i, or None if never in control."""
+    t = np.flatnonzero(ro.active[i] == k)
+    if not len(t):
+        return None
+    out = np.flatnonzero(ro.active[i][t[0]:] != k)
+    return int(t[0]), int(out[0]) if len(out) else len(ro.active[i]) - 1 - int(t[0])
+
+
+def failure_report(task: relay.Task, graph: list, seed: int, n: int) -> dict:
+    """The graph from rho (`n` starts, seed `seed`): failures by the node in control at the end, and per node
+    the quartiles of V_k where it took control and the median steps it kept it, failed and successful apart."""
+    ro = relay.evaluate(task, graph, seed, n)
+    ok = ro.success
+    report = {"episodes": len(ok), "success_rate": float(ok.mean()),
+              "failed_under": np.bincount([int(ro.active[i][-1]) for i in np.flatnonzero(~ok)],
+                                          minlength=len(graph)).tolist(), "nodes": []}
+    for k, node in enumerate(graph):
+        row = {"node": k, "v_bar": node.v_bar}
+        for name, sel in (("failed", ~ok), ("succeeded", ok)):
+            got = [(i, h) for i in np.flatnonzero(sel) if (h := handed_to(ro, i, k)) is not None]
+            v = np.array([relay.value(node, ro.obs[i][t:t + 1])[0] for i, (t, _) in got])
+            row[name] = {"episodes": len(got), "v_quartiles": np.percentile(v, [25, 50, 75]).tolist()
+                         if len(v) else None, "median_steps": float(np.median([s for _, (_, s) in got])) if got else None}
+        report["nodes"].append(row)
+    return report
+
+
+def main(argv=None) -> int:
+    p = relay._Parser(prog="failures.py", description="Where a run folder's graph fails from rho, and from what V.")
+    p.add_argument("task", help="the run's task: a built-in name, or FILE.py[:NAME]")
+    p.add_argument("dir", type=Path, help="the run folder")
+    p.add_argument("--seed", type=relay._count("--seed"), default=0, help="the run's seed (default 0)")
+    p.add_argument("--episodes", type=relay._count("--episodes"), default=100, help="rollouts from rho")
+    args = p.parse_args(argv)
+    try:
+        task = relay.get_task(args.task)
+        if not args.dir.is_dir():
+            raise RelayError(f"run folder {args.dir} does not exist")
+        r = failure_report(task, relay.load_graph(task, args.dir), args.seed + 7, args.episodes)
+    except RelayError as e:
+        print(f"failures.py: error: {e}", file=sys.stderr)
+        return 2
+    print(f"success from rho {100 * r['success_rate']:.0f}% over {r['episodes']} rollouts; failed episodes ended "
+          "under " + ", ".join(f"node {k} {c}x" for k, c in enumerate(r["failed_under"]) if c))
+    for row in r["nodes"]:
+        print(f"node {row['node']} (V-bar {row['v_bar']:.1f}) handed control: " + "; ".join(
+            f"{name} {d['episodes']} episodes, V there " + ("-" if d["v_quartiles"] is None else "/".join(
+                f"{v:.6g}" for v in d["v_quartiles"])) + " (quartiles), kept control "
+            f"{d['median_steps']} steps (median)" for name, d in (("failed", row["failed"]),
+                                                                   ("succeeded", row["succeeded"]))))
+    (args.dir / "failures.json").write_text(json.dumps(r, indent=1))
+    print(f"{args.dir / 'failures.json'} written")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
