@@ -691,6 +691,18 @@ def test_failure_report_puts_each_failed_episode_under_the_node_in_control_at_it
                 np.testing.assert_allclose(row[name]["v_quartiles"][1], np.median(v), rtol=1e-3)
 
 
+def test_failures_cli_runs_the_graph_with_a_threshold_set_by_v_bar_and_rejects_a_bad_one(tmp_path, capsys):
+    task = relay.cartpole_task()
+    relay.save_graph(task, two_node_graph(task, v_bar=50.0), tmp_path, seed=0)
+    assert failures.main(["cartpole", str(tmp_path), "--episodes", "2", "--v-bar", "0=123.5"]) == 0
+    assert "node 0 (V-bar 123.5)" in capsys.readouterr().out and not (tmp_path / "failures.json").exists()
+    assert failures.main(["cartpole", str(tmp_path), "--episodes", "2"]) == 0
+    assert "node 0 (V-bar 50.0)" in capsys.readouterr().out and (tmp_path / "failures.json").exists()
+    assert failures.main(["cartpole", str(tmp_path), "--v-bar", "2=1"]) == 2
+    err = capsys.readouterr().err
+    assert "--v-bar wants K=V with K a node of the graph (0-1), got '2=1'" in err and len(err.splitlines()) == 1
+
+
 def test_rollout_plot_is_written(tmp_path):
     pytest.importorskip("matplotlib")
     task = relay.cartpole_task()
@@ -1115,7 +1127,7 @@ def run_script(script, *args):
 def test_every_experiment_script_says_how_to_run_it(capsys):
     import seeds
     import humanoid_lock
-    for main in (baselines.main, render.main, chains.main, humanoid_lock.main, seeds.parse_args):  # (seeds.main also installs a SIGTERM handler)
+    for main in (baselines.main, render.main, chains.main, failures.main, humanoid_lock.main, seeds.parse_args):  # (seeds.main also installs a SIGTERM handler)
         try:
             code = main(["--help"])
         except SystemExit as e:  # argparse's --help

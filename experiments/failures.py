@@ -1,6 +1,6 @@
 """Where a trained graph fails: its rollouts from rho, split by outcome, with the hand-overs.
 
-    python experiments/failures.py TASK DIR [--seed N] [--episodes N]
+    python experiments/failures.py TASK DIR [--seed N] [--episodes N] [--v-bar K=V ...]
 
 For the graph saved in DIR (relay.py's run folder), the same fresh starts from the original rho
 as `relay.py --evaluate DIR` (seed N + 7). It prints which node was in control at each failed
@@ -9,7 +9,8 @@ handed (its first step in control) and how long it then kept control, for the fa
 successful episodes apart. A node whose failures start at the same V_k as its successes fails
 from states its threshold V-bar_k cannot tell apart (Alg. 3's classifier), so a better threshold
 would not help there; a node whose failures start at lower V_k would be helped by a higher one.
-Writes DIR/failures.json.
+--v-bar K=V runs the same graph with node K's threshold set to V: what a stricter (or looser)
+hand-over to node K does with the same policies. Writes DIR/failures.json (without --v-bar).
 """
 import json
 import sys
@@ -56,12 +57,19 @@ def main(argv=None) -> int:
     p.add_argument("dir", type=Path, help="the run folder")
     p.add_argument("--seed", type=relay._count("--seed"), default=0, help="the run's seed (default 0)")
     p.add_argument("--episodes", type=relay._count("--episodes"), default=100, help="rollouts from rho")
+    p.add_argument("--v-bar", action="append", default=[], metavar="K=V", help="set node K's threshold to V")
     args = p.parse_args(argv)
     try:
         task = relay.get_task(args.task)
         if not args.dir.is_dir():
             raise RelayError(f"run folder {args.dir} does not exist")
-        r = failure_report(task, relay.load_graph(task, args.dir), args.seed + 7, args.episodes)
+        graph = relay.load_graph(task, args.dir)
+        for item in args.v_bar:
+            k, _, v = item.partition("=")
+            if not (k.isdecimal() and int(k) < len(graph)) or not v.lstrip("-").replace(".", "", 1).isdecimal():
+                raise RelayError(f"--v-bar wants K=V with K a node of the graph (0-{len(graph) - 1}), got {item!r}")
+            graph[int(k)].v_bar = float(v)
+        r = failure_report(task, graph, args.seed + 7, args.episodes)
     except RelayError as e:
         print(f"failures.py: error: {e}", file=sys.stderr)
         return 2
@@ -73,8 +81,9 @@ def main(argv=None) -> int:
                 f"{v:.6g}" for v in d["v_quartiles"])) + " (quartiles), kept control "
             f"{d['median_steps']} steps (median)" for name, d in (("failed", row["failed"]),
                                                                    ("succeeded", row["succeeded"]))))
-    (args.dir / "failures.json").write_text(json.dumps(r, indent=1))
-    print(f"{args.dir / 'failures.json'} written")
+    if not args.v_bar:
+        (args.dir / "failures.json").write_text(json.dumps(r, indent=1))
+        print(f"{args.dir / 'failures.json'} written")
     return 0
 
 
