@@ -701,6 +701,8 @@ def test_failures_cli_runs_the_graph_with_a_threshold_set_by_v_bar_and_rejects_a
     assert failures.main(["cartpole", str(tmp_path), "--v-bar", "2=1"]) == 2
     err = capsys.readouterr().err
     assert "--v-bar wants K=V with K a node of the graph (0-1), got '2=1'" in err and len(err.splitlines()) == 1
+    assert failures.main(["cartpole", str(tmp_path), "--v-bar", "0=abc"]) == 2
+    assert "got '0=abc'" in capsys.readouterr().err
 
 
 def test_rollout_plot_is_written(tmp_path):

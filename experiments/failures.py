@@ -45,8 +45,8 @@ def failure_report(task: relay.Task, graph: list, seed: int, n: int) -> dict:
         for name, sel in (("failed", ~ok), ("succeeded", ok)):
             got = [(i, h) for i in np.flatnonzero(sel) if (h := handed_to(ro, i, k)) is not None]
             v = np.array([relay.value(node, ro.obs[i][t:t + 1])[0] for i, (t, _) in got])
-            row[name] = {"episodes": len(got), "v_quartiles": np.percentile(v, [25, 50, 75]).tolist()
-                         if len(v) else None, "median_steps": float(np.median([s for _, (_, s) in got])) if got else None}
+            row[name] = {"episodes": len(got), "v_quartiles": np.percentile(v, [25, 50, 75]).tolist() if got else None,
+                         "median_steps": float(np.median([s for _, (_, s) in got])) if got else None}
         report["nodes"].append(row)
     return report
 
@@ -66,9 +66,11 @@ def main(argv=None) -> int:
         graph = relay.load_graph(task, args.dir)
         for item in args.v_bar:
             k, _, v = item.partition("=")
-            if not (k.isdecimal() and int(k) < len(graph)) or not v.lstrip("-").replace(".", "", 1).isdecimal():
-                raise RelayError(f"--v-bar wants K=V with K a node of the graph (0-{len(graph) - 1}), got {item!r}")
-            graph[int(k)].v_bar = float(v)
+            try:
+                graph[int(k) if k.isdecimal() else len(graph)].v_bar = float(v)
+            except (IndexError, ValueError):
+                raise RelayError(f"--v-bar wants K=V with K a node of the graph (0-{len(graph) - 1}), "
+                                 f"got {item!r}") from None
         r = failure_report(task, graph, args.seed + 7, args.episodes)
     except RelayError as e:
         print(f"failures.py: error: {e}", file=sys.stderr)
