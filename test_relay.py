@@ -1136,6 +1136,14 @@ def test_every_experiment_script_says_how_to_run_it(capsys):
             code = e.code
         assert code == 0 and "usage" in capsys.readouterr().out.lower(), main.__module__
 
+def test_seeds_refuses_the_relay_arguments_it_sets_itself(capsys):
+    import seeds
+    for own in ("--seed=3", "--out", "--res", "--evaluate"):  # argparse's prefixes count too
+        with pytest.raises(SystemExit) as e:
+            seeds.parse_args(["cartpole", "--seeds", "0", "--", own])
+        assert e.value.code == 2 and "sets --seed, --out and --resume itself" in capsys.readouterr().err, own
+    assert seeds.parse_args(["cartpole", "--seeds", "0", "--", "--episodes", "8"])[1] == ["--episodes", "8"]
+
 def test_render_script_draws_the_graph_with_the_node_in_control(tmp_path):
     pytest.importorskip("pygame")
     PIL = pytest.importorskip("PIL.Image")

@@ -36,7 +36,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))  # `import relay` from any working directory
 
 # relay.py arguments the sweep sets itself, or that make a run write no DIR/seedN/summary.json
-OWN_ARGS = ("--seed", "--out", "--resume", "--evaluate", "--baseline", "--samples", "--render")
+OWN_ARGS = ("--seed", "--out", "--resume", "--evaluate")
 COLUMNS = ["seed", "nodes", "samples", "success", "mean_return", "wall_s", "wall_from"]
 
 
@@ -123,8 +123,8 @@ def parse_args(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     for a in extra:
         name = a.split("=")[0]
         if len(name) > 2 and any(own.startswith(name) for own in OWN_ARGS):
-            p.error(f"{a} after -- : the sweep sets --seed, --out and --resume itself, and --evaluate/--baseline "
-                    "runs write no DIR/seedN/summary.json")
+            p.error(f"{a} after -- : the sweep sets --seed, --out and --resume itself, and an --evaluate run "
+                    "writes no DIR/seedN/summary.json")
     return args, extra
 
 
