@@ -700,9 +700,10 @@ def test_failures_cli_runs_the_graph_with_a_threshold_set_by_v_bar_and_rejects_a
     assert "node 0 (V-bar 50.0)" in capsys.readouterr().out and (tmp_path / "failures.json").exists()
     assert failures.main(["cartpole", str(tmp_path), "--v-bar", "2=1"]) == 2
     err = capsys.readouterr().err
-    assert "--v-bar wants K=V with K a node of the graph (0-1), got '2=1'" in err and len(err.splitlines()) == 1
-    assert failures.main(["cartpole", str(tmp_path), "--v-bar", "0=abc"]) == 2
-    assert "got '0=abc'" in capsys.readouterr().err
+    assert "--v-bar wants K=V with K a node of the graph (0-1) and V a finite number, got '2=1'" in err and len(err.splitlines()) == 1
+    for bad in ("0=abc", "0=nan", "0=inf"):
+        assert failures.main(["cartpole", str(tmp_path), "--v-bar", bad]) == 2
+        assert f"got '{bad}'" in capsys.readouterr().err
 
 
 def test_rollout_plot_is_written(tmp_path):

@@ -67,10 +67,13 @@ def main(argv=None) -> int:
         for item in args.v_bar:
             k, _, v = item.partition("=")
             try:
-                graph[int(k) if k.isdecimal() else len(graph)].v_bar = float(v)
-            except (IndexError, ValueError):
-                raise RelayError(f"--v-bar wants K=V with K a node of the graph (0-{len(graph) - 1}), "
-                                 f"got {item!r}") from None
+                v = float(v)
+            except ValueError:
+                v = np.nan
+            if not (k.isdecimal() and int(k) < len(graph) and np.isfinite(v)):
+                raise RelayError(f"--v-bar wants K=V with K a node of the graph (0-{len(graph) - 1}) and V a finite "
+                                 f"number, got {item!r}")
+            graph[int(k)].v_bar = v
         r = failure_report(task, graph, args.seed + 7, args.episodes)
     except RelayError as e:
         print(f"failures.py: error: {e}", file=sys.stderr)
