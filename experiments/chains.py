@@ -19,6 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # `import relay` from any working directory
 import relay  # noqa: E402
+import run_folder  # noqa: E402  (the arguments and loading shared with the other run-folder scripts)
 from relay import Node, RelayError, Task  # noqa: E402
 
 
@@ -67,17 +68,12 @@ def chain_summary(task: Task, graph: list[Node], ev_seed: int, n: int | None = N
 
 
 def main(argv=None) -> int:
-    p = relay._Parser(prog="chains.py", description="Alg. 2's chains of a run folder, each executed from rho.")
-    p.add_argument("task", help="the run's task: a built-in name, or FILE.py[:NAME]")
-    p.add_argument("dir", type=Path, help="a run folder of relay.py TASK --chains N")
-    p.add_argument("--seed", type=relay._count("--seed"), default=0, help="the run's seed (default 0)")
-    p.add_argument("--episodes", type=relay._count("--episodes"), default=100, help="rollouts per chain")
+    p = run_folder.parser("chains.py", "Alg. 2's chains of a run folder, each executed from rho.",
+                          "a run folder of relay.py TASK --chains N", episodes_help="rollouts per chain")
     args = p.parse_args(argv)
     try:
-        task = relay.get_task(args.task)
-        if not args.dir.is_dir():
-            raise RelayError(f"run folder {args.dir} does not exist")
-        rows = chain_summary(task, relay.load_graph(task, args.dir), args.seed + 7, args.episodes)
+        task, graph = run_folder.open_run(args)
+        rows = chain_summary(task, graph, args.seed + 7, args.episodes)
     except RelayError as e:
         print(f"chains.py: error: {e}", file=sys.stderr)
         return 2

@@ -20,6 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # `import relay` from any working directory
 import relay  # noqa: E402
+import run_folder  # noqa: E402  (the arguments and loading shared with the other run-folder scripts)
 from relay import RelayError  # noqa: E402
 
 
@@ -52,18 +53,11 @@ def failure_report(task: relay.Task, graph: list, seed: int, n: int) -> dict:
 
 
 def main(argv=None) -> int:
-    p = relay._Parser(prog="failures.py", description="Where a run folder's graph fails from rho, and from what V.")
-    p.add_argument("task", help="the run's task: a built-in name, or FILE.py[:NAME]")
-    p.add_argument("dir", type=Path, help="the run folder")
-    p.add_argument("--seed", type=relay._count("--seed"), default=0, help="the run's seed (default 0)")
-    p.add_argument("--episodes", type=relay._count("--episodes"), default=100, help="rollouts from rho")
+    p = run_folder.parser("failures.py", "Where a run folder's graph fails from rho, and from what V.")
     p.add_argument("--v-bar", action="append", default=[], metavar="K=V", help="set node K's threshold to V")
     args = p.parse_args(argv)
     try:
-        task = relay.get_task(args.task)
-        if not args.dir.is_dir():
-            raise RelayError(f"run folder {args.dir} does not exist")
-        graph = relay.load_graph(task, args.dir)
+        task, graph = run_folder.open_run(args)
         for item in args.v_bar:
             k, _, v = item.partition("=")
             try:

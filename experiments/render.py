@@ -18,6 +18,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # `import relay` from any working directory
 import relay  # noqa: E402
+import run_folder  # noqa: E402  (the arguments and loading shared with the other run-folder scripts)
 from relay import Node, RelayError, Rollouts, Task  # noqa: E402
 
 
@@ -173,19 +174,13 @@ class Filmed(gym.Wrapper):
 
 
 def main(argv=None) -> int:
-    p = relay._Parser(prog="render.py", description="Pictures and a video of a run folder written by relay.py.")
-    p.add_argument("task", help="the run's task: a built-in name, or FILE.py[:NAME]")
-    p.add_argument("dir", type=Path, help="the run folder")
+    p = run_folder.parser("render.py", "Pictures and a video of a run folder written by relay.py.",
+                          episodes=5, episodes_help="rollouts in rollouts.png")
     p.add_argument("--gif", action="store_true", help="also DIR/graph.gif: one episode from rho, framed in the "
                    "colour of the node in control (needs pygame and pillow)")
-    p.add_argument("--seed", type=relay._count("--seed"), default=0, help="the run's seed (default 0)")
-    p.add_argument("--episodes", type=relay._count("--episodes"), default=5, help="rollouts in rollouts.png")
     args = p.parse_args(argv)
     try:
-        task = relay.get_task(args.task)
-        if not args.dir.is_dir():
-            raise RelayError(f"run folder {args.dir} does not exist")
-        graph = relay.load_graph(task, args.dir)
+        task, graph = run_folder.open_run(args)
         ev = relay.evaluate(task, graph, args.seed + 7, args.episodes)  # the first starts of relay.py --evaluate
         for name, ok in (("rollouts.png", plot_rollouts(ev, args.dir / "rollouts.png", obs_names=obs_names(task))),
                          ("graph.png", plot_graph(task, graph, args.dir / "graph.png"))):
