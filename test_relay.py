@@ -925,6 +925,14 @@ def test_humanoid_lock_holds_a_hinge_under_full_torque_and_frees_it_when_off():
             envs.PlanarHumanoid(lock=bad)
 
 
+def test_the_half_sigma_node_probe_changes_only_sigma_node():
+    for name, built_in in (("walker", "walker"), ("walker_push", "walker-push"), ("hopper", "hopper")):
+        probe, task = relay.get_task(f"{HERE / 'experiments' / 'half_sigma_node.py'}:{name}"), relay.TASKS[built_in]()
+        np.testing.assert_array_equal(probe.sigma_node, task.sigma_node / 2)
+        np.testing.assert_array_equal(probe.mu_rho, task.mu_rho)
+        assert probe.schedule == task.schedule and probe.name == task.name
+
+
 def test_the_humanoid_lock_task_narrows_node_0s_hinges_only():
     task = relay.get_task(str(HERE / "experiments" / "humanoid_lock.py"))
     (lock, none) = (st.env_kwargs for st in task.subtasks)
