@@ -3,6 +3,7 @@
 Tiny budgets, seeded, no wall-clock asserts. Run: pytest
 """
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -929,8 +930,9 @@ def test_the_half_sigma_node_probe_changes_only_sigma_node():
     for name, built_in in (("walker", "walker"), ("walker_push", "walker-push"), ("hopper", "hopper")):
         probe, task = relay.get_task(f"{HERE / 'experiments' / 'half_sigma_node.py'}:{name}"), relay.TASKS[built_in]()
         np.testing.assert_array_equal(probe.sigma_node, task.sigma_node / 2)
-        np.testing.assert_array_equal(probe.mu_rho, task.mu_rho)
-        assert probe.schedule == task.schedule and probe.name == task.name
+        for f in dataclasses.fields(task):  # every other field that is data (arrays, numbers, configs) unchanged
+            if f.name != "sigma_node" and not callable(getattr(task, f.name)):
+                assert repr(getattr(probe, f.name)) == repr(getattr(task, f.name)), (name, f.name)
 
 
 def test_the_humanoid_lock_task_narrows_node_0s_hinges_only():
