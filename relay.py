@@ -990,7 +990,7 @@ TASKS: dict[str, Callable[[], Task]] = {
     "cartpole": cartpole_task,
     "hopper": lambda: robot_task("hopper", "RelayHopper-v0", envs.Hopper, "supine"),
     "walker-push": lambda: robot_task("walker-push", "RelayWalker2D-v0", envs.Walker2D, "pushed", success_target=0.9),
-    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", success_target=0.7),
+    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine"),
     "humanoid": humanoid_task,
 }
 
