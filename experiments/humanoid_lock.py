@@ -5,6 +5,8 @@ can return to, in place of relay.humanoid_task's torso-pitch assist:
     python experiments/humanoid_lock.py runs/NAME [--seed N]                    # the graph, node 0, node 1 alone
     python relay.py experiments/humanoid_lock.py:arms --out runs/NAME --seed N # only the arms narrowed
     python experiments/humanoid_lock.py runs/NAME --task arms [--seed N]
+    python relay.py experiments/humanoid_lock.py:passive_arms --out runs/NAME --seed N  # arms, their torque costs
+    python experiments/humanoid_lock.py runs/NAME --task passive_arms [--seed N]
 
 Subtask 0 (the root) learns to walk with the hinges in LOCK narrowed to a range
 (envs.PlanarHumanoid's `lock` option; node 0 still outputs their torques). Inside the range
@@ -23,6 +25,7 @@ input, so node 1 could never hand over and node 0 would see noise.
 import sys
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # `import relay` from any working directory
@@ -39,10 +42,25 @@ LOCK = {"right_shin": (-0.5, 0.0), "left_shin": (-0.5, 0.0),
 ARMS = {name: r for name, r in LOCK.items() if "arm" in name}
 
 
+class LockCost(gym.Wrapper):
+    """Node 0's env: each narrowed hinge's command a_j costs lock_cost * a_j^2 a step, so that node 0
+    learns to leave unpowered the joints it cannot use (their torque acts only once the range is lifted)."""
+
+    def __init__(self, env: gym.Env, lock_cost: float):
+        super().__init__(env)
+        self.idx, self.lock_cost = sorted(env.unwrapped.lock), lock_cost
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        a = np.clip(np.asarray(action, dtype=np.float64)[self.idx], -1.0, 1.0)
+        return obs, r - self.lock_cost * float(a @ a), term, trunc, info
+
+
 def lock_task(lock=LOCK, root_steps: int = 1_500_000, node_steps: int = 1_500_000, q_sigma: float = 0.5,
-              q_dot_sigma: float = 2.0, **overrides) -> relay.Task:
+              q_dot_sigma: float = 2.0, lock_cost: float = 0.0, **overrides) -> relay.Task:
     """The MANUAL humanoid with `lock` (envs.PlanarHumanoid's option) on for node 0 only; node 1
-    starts from rho_0 with the locked hinges' angle and velocity std raised to q_sigma, q_dot_sigma."""
+    starts from rho_0 with the locked hinges' angle and velocity std raised to q_sigma, q_dot_sigma.
+    lock_cost > 0: node 0's env is `LockCost`'s."""
     cls = envs.PlanarHumanoid
     task = relay.robot_task("humanoid-lock", "RelayPlanarHumanoid-v0", cls, "standing", switching="any",
                             mode="manual", root_steps=root_steps, node_steps=node_steps, success_target=0.9,
@@ -54,6 +72,9 @@ def lock_task(lock=LOCK, root_steps: int = 1_500_000, node_steps: int = 1_500_00
     disturbed[[6 + n + j for j in locked]] = q_dot_sigma
     task.subtasks = [relay.Subtask(task.mu_rho0, task.sigma_rho0, None, {"lock": dict(lock)}),
                      relay.Subtask(task.mu_rho0, disturbed, 0, {})]
+    if lock_cost > 0:
+        make = task.make_env
+        task.make_env = lambda **kw: LockCost(make(**kw), lock_cost) if kw.get("lock") else make(**kw)
     return task
 
 
@@ -65,11 +86,17 @@ def arms() -> relay.Task:
     return lock_task(ARMS)
 
 
+def passive_arms() -> relay.Task:
+    """The arms narrowed for node 0, and their commands cost it 0.2 a^2 each: under the real physics
+    node 0 then leaves them hanging, where `arms`' node 0 swings them with torques it never needed."""
+    return lock_task(ARMS, lock_cost=0.2)
+
+
 def alone(folder: Path, seed: int = 0, n: int = 100, name: str = "task") -> None:
     """The graph saved in `folder`, and each node alone (re-parented to no parent, so nothing
     hands over), from the fresh starts relay.py's summary uses (seed + 7), under the real physics."""
     import dataclasses
-    t = {"task": task, "arms": arms}[name]()
+    t = {"task": task, "arms": arms, "passive_arms": passive_arms}[name]()
     graph = relay.load_graph(t, Path(folder))
     ev = relay.evaluate(t, graph, seed + 7, n)
     rows = [("graph", ev)] + [(f"node {k} alone", relay.execute(t, [dataclasses.replace(node, parent=None)],
@@ -91,7 +118,7 @@ def main(argv=None) -> int:
                       "the graph, and each node alone, from the same 100 starts.")
     p.add_argument("dir", type=Path, help="a run folder of python relay.py experiments/humanoid_lock.py")
     p.add_argument("--seed", type=relay._count("--seed"), default=0, help="the run's seed (default 0)")
-    p.add_argument("--task", choices=["task", "arms"], default="task", help="the Task the run trained (default task)")
+    p.add_argument("--task", choices=["task", "arms", "passive_arms"], default="task", help="the Task the run trained (default task)")
     args = p.parse_args(argv)
     try:
         alone(args.dir, args.seed, name=args.task)
