@@ -5,7 +5,7 @@ can return to, in place of relay.humanoid_task's torso-pitch assist:
     python experiments/humanoid_lock.py runs/NAME [--seed N]                    # the graph, node 0, node 1 alone
     python relay.py experiments/humanoid_lock.py:arms --out runs/NAME --seed N # only the arms narrowed
     python experiments/humanoid_lock.py runs/NAME --task arms [--seed N]
-    python relay.py experiments/humanoid_lock.py:passive_arms --out runs/NAME --seed N  # arms, their torque costs
+    python relay.py experiments/humanoid_lock.py:passive_arms --out runs/NAME --seed N  # arms; their commands cost
     python experiments/humanoid_lock.py runs/NAME --task passive_arms [--seed N]
 
 Subtask 0 (the root) learns to walk with the hinges in LOCK narrowed to a range
@@ -86,10 +86,10 @@ def arms() -> relay.Task:
     return lock_task(ARMS)
 
 
-def passive_arms() -> relay.Task:
-    """The arms narrowed for node 0, and their commands cost it 0.2 a^2 each: under the real physics
+def passive_arms(lock_cost: float = 2.0) -> relay.Task:
+    """The arms narrowed for node 0, and their commands cost it lock_cost a^2 each: under the real physics
     node 0 then leaves them hanging, where `arms`' node 0 swings them with torques it never needed."""
-    return lock_task(ARMS, lock_cost=0.2)
+    return lock_task(ARMS, lock_cost=lock_cost)
 
 
 def alone(folder: Path, seed: int = 0, n: int = 100, name: str = "task") -> None:
