@@ -7,6 +7,7 @@ can return to, in place of relay.humanoid_task's torso-pitch assist:
     python experiments/humanoid_lock.py runs/NAME --task arms [--seed N]
     python relay.py experiments/humanoid_lock.py:passive_arms --out runs/NAME --seed N  # arms; their commands cost
     python experiments/humanoid_lock.py runs/NAME --task passive_arms [--seed N]
+    python relay.py experiments/humanoid_lock.py:arms_out --out runs/NAME --seed N      # from the arms anywhere
 
 Subtask 0 (the root) learns to walk with the hinges in LOCK narrowed to a range
 (envs.PlanarHumanoid's `lock` option; node 0 still outputs their torques). Inside the range
@@ -92,11 +93,19 @@ def passive_arms(lock_cost: float = 2.0) -> relay.Task:
     return lock_task(ARMS, lock_cost=lock_cost)
 
 
+def arms_out() -> relay.Task:
+    """`passive_arms` from a rho that needs node 1: standing with the arms anywhere (their angle and
+    velocity std q_sigma, q_dot_sigma as node 1's rho_1), outside the range node 0 trained in."""
+    task = passive_arms()
+    task.mu_rho, task.sigma_rho = task.subtasks[1].mu.copy(), task.subtasks[1].sigma.copy()
+    return task
+
+
 def alone(folder: Path, seed: int = 0, n: int = 100, name: str = "task") -> None:
     """The graph saved in `folder`, and each node alone (re-parented to no parent, so nothing
     hands over), from the fresh starts relay.py's summary uses (seed + 7), under the real physics."""
     import dataclasses
-    t = {"task": task, "arms": arms, "passive_arms": passive_arms}[name]()
+    t = {"task": task, "arms": arms, "passive_arms": passive_arms, "arms_out": arms_out}[name]()
     graph = relay.load_graph(t, Path(folder))
     ev = relay.evaluate(t, graph, seed + 7, n)
     rows = [("graph", ev)] + [(f"node {k} alone", relay.execute(t, [dataclasses.replace(node, parent=None)],
@@ -118,7 +127,7 @@ def main(argv=None) -> int:
                       "the graph, and each node alone, from the same 100 starts.")
     p.add_argument("dir", type=Path, help="a run folder of python relay.py experiments/humanoid_lock.py")
     p.add_argument("--seed", type=relay._count("--seed"), default=0, help="the run's seed (default 0)")
-    p.add_argument("--task", choices=["task", "arms", "passive_arms"], default="task", help="the Task the run trained (default task)")
+    p.add_argument("--task", choices=["task", "arms", "passive_arms", "arms_out"], default="task", help="the Task the run trained (default task)")
     args = p.parse_args(argv)
     try:
         alone(args.dir, args.seed, name=args.task)
