@@ -750,12 +750,15 @@ class PlanarHumanoid(PlanarRobot):
 
     ## Arguments
     `gymnasium.make("RelayPlanarHumanoid-v0", render_mode=None, root_termination=False,
-    fall_termination=False, torso_assist=0.0, lock=())`. `lock` narrows hinges, each named by its
+    fall_termination=False, torso_assist=0.0, lock=(), lock_cost=0.0)`. `lock` narrows hinges, each named by its
     child link (right_thigh = right hip, right_shin = knee, right_foot = ankle, right_upper_arm =
     shoulder, right_forearm = elbow; left_ alike): a sequence of names locks each at the standing pose (q = 0), a mapping
     name -> (lo, hi) rad limits it to that range inside its own limits (lo == hi: locked at lo).
     The motor torque still acts (a lock takes it up); starts are clipped into the ranges (a
     locked hinge starts at rest). Inside the ranges the physics is the unconstrained robot's.
+    `lock_cost` >= 0 charges each narrowed hinge's command a_j lock_cost * a_j^2 a step in the
+    reward, so that a policy trained under `lock` leaves those hinges unpowered (its torque there
+    acts only once the ranges are lifted).
 
     ## Version History
     v0: first version; masses and sizes are round numbers of an adult's proportions, not a
@@ -767,11 +770,13 @@ class PlanarHumanoid(PlanarRobot):
     root_angle = 1.0
 
     def __init__(self, render_mode: str | None = None, root_termination: bool = False,
-                 fall_termination: bool = False, torso_assist: float = 0.0, lock=()):
-        if torso_assist < 0:
-            raise ValueError(f"torso_assist must be >= 0 (N m/rad), got {torso_assist}")
-        self.torso_assist = float(torso_assist)
+                 fall_termination: bool = False, torso_assist: float = 0.0, lock=(), lock_cost: float = 0.0):
+        for name, v in (("torso_assist", torso_assist), ("lock_cost", lock_cost)):
+            if not v >= 0:
+                raise ValueError(f"{name} must be >= 0, got {v}")
+        self.torso_assist, self.lock_cost = float(torso_assist), float(lock_cost)
         self.lock = self.lock_ranges(lock)
+        self._locked = sorted(self.lock)
         super().__init__(render_mode, root_termination, fall_termination)
 
     @classmethod
@@ -805,6 +810,13 @@ class PlanarHumanoid(PlanarRobot):
             limits = {c.b: c for c in self.space.constraints if isinstance(c, pymunk.RotaryLimitJoint)}
             for j, (lo, hi) in self.lock.items():
                 limits[self.bodies[j + 1]].min, limits[self.bodies[j + 1]].max = lo, hi
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        if self.lock_cost > 0 and self._locked:
+            a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.n_joints)[self._locked], -1.0, 1.0)
+            reward -= self.lock_cost * float(a @ a)
+        return obs, reward, terminated, truncated, info
 
     def _set_state(self, s):
         if self.lock:

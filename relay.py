@@ -975,23 +975,23 @@ def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
         # Alg. 2 (--chains 2, the paper's hopper): the first root leans back (theta > 0), the second forward
         alg2=Alg2(roots=[(starts["standing"] + lean, wider), (starts["standing"] - lean, wider)])), **overrides)
 
-def humanoid_task(assist: float = 2000.0) -> Task:
-    """Humanoid walks (Appendix B.5), MANUAL: node 0 with the torso pitch assist on (the stand-in for the
-    sagittal-plane restriction), node 1 without it; the physics at run time is unconstrained."""
-    n = len(envs.PlanarHumanoid.links) - 1
+def humanoid_task(lock_cost: float = 2.0) -> Task:
+    """Humanoid walks (B.5), MANUAL: node 0 with the arms narrowed near hanging, each arm command costing lock_cost
+    a^2 (ours, for the sagittal-plane restriction); node 1 under the real physics from standing, the arms anywhere."""
+    arms = {"right_upper_arm": (-0.2, 0.2), "left_upper_arm": (-0.2, 0.2), "right_forearm": (0.0, 0.2),
+            "left_forearm": (0.0, 0.2)}  # rad (envs.PlanarHumanoid's `lock`)
     task = robot_task("humanoid", "RelayPlanarHumanoid-v0", envs.PlanarHumanoid, "standing", switching="any",
                       mode="manual", root_steps=1_500_000, node_steps=1_500_000, success_target=0.9)
-    disturbed = np.array([0.0, 0.0, 0.3, *[0.2] * n, 0.5, 0.5, 1.0, *[1.0] * n])
-    task.subtasks = [Subtask(task.mu_rho0, task.sigma_rho0, None, {"torso_assist": assist}),
+    q, disturbed = [3 + j for j in envs.PlanarHumanoid.lock_ranges(arms)], task.sigma_rho0.copy()
+    disturbed[q], disturbed[[13 + i for i in q]] = 0.5, 2.0  # the arms' angle and velocity std (rad, rad/s)
+    task.subtasks = [Subtask(task.mu_rho0, task.sigma_rho0, None, {"lock": arms, "lock_cost": lock_cost}),
                      Subtask(task.mu_rho0, disturbed, 0, {})]
     return task
 
 TASKS: dict[str, Callable[[], Task]] = {
-    "cartpole": cartpole_task,
-    "hopper": lambda: robot_task("hopper", "RelayHopper-v0", envs.Hopper, "supine"),
+    "cartpole": cartpole_task, "hopper": lambda: robot_task("hopper", "RelayHopper-v0", envs.Hopper, "supine"),
     "walker-push": lambda: robot_task("walker-push", "RelayWalker2D-v0", envs.Walker2D, "pushed", success_target=0.9),
-    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine"),
-    "humanoid": humanoid_task,
+    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine"), "humanoid": humanoid_task,
 }
 
 if __name__ == "__main__":

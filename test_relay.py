@@ -948,6 +948,21 @@ def test_the_humanoid_lock_task_narrows_node_0s_hinges_only():
         assert lo - 1e-9 <= env.unwrapped.state[3 + j] <= hi + 1e-9
 
 
+def test_passive_arms_charges_node_0_for_its_arm_commands_only():
+    task = relay.get_task(str(HERE / "experiments" / "humanoid_lock.py") + ":passive_arms")
+    a = np.r_[np.zeros(6), 0.5, -1.0, 0.25, 1.0].astype(np.float32)  # the arms' commands: shoulder, elbow, twice
+    node0 = task.subtasks[0].env_kwargs
+    charged, plain = task.make_env(**node0), task.make_env(**{**node0, "lock_cost": 0.0})
+    (charged.reset(seed=0), plain.reset(seed=0))
+    assert charged.step(a)[1] - plain.step(a)[1] == pytest.approx(-2.0 * (0.25 + 1 + 0.0625 + 1))
+    assert task.subtasks[1].env_kwargs == {}  # node 1: the real physics, no charge
+    with pytest.raises(ValueError, match="lock_cost"):
+        envs.PlanarHumanoid(lock_cost=-1.0)
+    out = relay.get_task(str(HERE / "experiments" / "humanoid_lock.py") + ":arms_out")
+    arms = [3 + 6, 3 + 7, 3 + 8, 3 + 9]  # hinges 6-9 are the arms' (state [x, y, theta, q(10), ...])
+    assert np.all(out.sigma_rho[arms] == 0.5) and np.all(out.sigma_rho[[13 + j for j in arms]] == 2.0)
+
+
 def test_an_episode_is_written_as_a_gif(tmp_path):
     pytest.importorskip("pygame")
     pytest.importorskip("PIL")

@@ -26,7 +26,6 @@ input, so node 1 could never hand over and node 0 would see noise.
 import sys
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # `import relay` from any working directory
@@ -43,25 +42,11 @@ LOCK = {"right_shin": (-0.5, 0.0), "left_shin": (-0.5, 0.0),
 ARMS = {name: r for name, r in LOCK.items() if "arm" in name}
 
 
-class LockCost(gym.Wrapper):
-    """Node 0's env: each narrowed hinge's command a_j costs lock_cost * a_j^2 a step, so that node 0
-    learns to leave unpowered the joints it cannot use (their torque acts only once the range is lifted)."""
-
-    def __init__(self, env: gym.Env, lock_cost: float):
-        super().__init__(env)
-        self.idx, self.lock_cost = sorted(env.unwrapped.lock), lock_cost
-
-    def step(self, action):
-        obs, r, term, trunc, info = self.env.step(action)
-        a = np.clip(np.asarray(action, dtype=np.float64)[self.idx], -1.0, 1.0)
-        return obs, r - self.lock_cost * float(a @ a), term, trunc, info
-
-
 def lock_task(lock=LOCK, root_steps: int = 1_500_000, node_steps: int = 1_500_000, q_sigma: float = 0.5,
               q_dot_sigma: float = 2.0, lock_cost: float = 0.0, **overrides) -> relay.Task:
     """The MANUAL humanoid with `lock` (envs.PlanarHumanoid's option) on for node 0 only; node 1
     starts from rho_0 with the locked hinges' angle and velocity std raised to q_sigma, q_dot_sigma.
-    lock_cost > 0: node 0's env is `LockCost`'s."""
+    lock_cost > 0: each narrowed hinge's command costs node 0 lock_cost a^2 a step (envs.PlanarHumanoid's option)."""
     cls = envs.PlanarHumanoid
     task = relay.robot_task("humanoid-lock", "RelayPlanarHumanoid-v0", cls, "standing", switching="any",
                             mode="manual", root_steps=root_steps, node_steps=node_steps, success_target=0.9,
@@ -71,11 +56,9 @@ def lock_task(lock=LOCK, root_steps: int = 1_500_000, node_steps: int = 1_500_00
     disturbed = task.sigma_rho0.copy()
     disturbed[[3 + j for j in locked]] = q_sigma
     disturbed[[6 + n + j for j in locked]] = q_dot_sigma
-    task.subtasks = [relay.Subtask(task.mu_rho0, task.sigma_rho0, None, {"lock": dict(lock)}),
+    task.subtasks = [relay.Subtask(task.mu_rho0, task.sigma_rho0, None,
+                                   {"lock": dict(lock), **({"lock_cost": lock_cost} if lock_cost > 0 else {})}),
                      relay.Subtask(task.mu_rho0, disturbed, 0, {})]
-    if lock_cost > 0:
-        make = task.make_env
-        task.make_env = lambda **kw: LockCost(make(**kw), lock_cost) if kw.get("lock") else make(**kw)
     return task
 
 
