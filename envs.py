@@ -719,10 +719,9 @@ class PlanarHumanoid(PlanarRobot):
 
     The paper's node 0 learns to walk with the motion restricted to the sagittal plane; node 1
     learns in full space. A planar robot is always in its sagittal plane, so the constraint
-    lifted here is its 2-D analogue: `torso_assist` > 0 adds a damped rotary spring between the
-    world and the torso (stiffness `torso_assist` N m/rad, damping a tenth of it, rest angle 0)
-    that holds the torso pitch near upright, the way the plane restriction removes the
-    falling-sideways modes. Off (0, the default) is the unconstrained robot.
+    lifted here is a 2-D stand-in with the property that matters, a coordinate the free robot can
+    come back to: `lock` narrows named hinges to a range (below), and `lock_cost` charges their
+    commands. The default is the unconstrained robot.
 
     ## Action Space
     `Box(-1, 1, (10,), float32)`: right hip, knee, ankle, left hip, knee, ankle (x 100, 100, 50
@@ -750,7 +749,7 @@ class PlanarHumanoid(PlanarRobot):
 
     ## Arguments
     `gymnasium.make("RelayPlanarHumanoid-v0", render_mode=None, root_termination=False,
-    fall_termination=False, torso_assist=0.0, lock=(), lock_cost=0.0)`. `lock` narrows hinges, each named by its
+    fall_termination=False, lock=(), lock_cost=0.0)`. `lock` narrows hinges, each named by its
     child link (right_thigh = right hip, right_shin = knee, right_foot = ankle, right_upper_arm =
     shoulder, right_forearm = elbow; left_ alike): a sequence of names locks each at the standing pose (q = 0), a mapping
     name -> (lo, hi) rad limits it to that range inside its own limits (lo == hi: locked at lo).
@@ -770,11 +769,10 @@ class PlanarHumanoid(PlanarRobot):
     root_angle = 1.0
 
     def __init__(self, render_mode: str | None = None, root_termination: bool = False,
-                 fall_termination: bool = False, torso_assist: float = 0.0, lock=(), lock_cost: float = 0.0):
-        for name, v in (("torso_assist", torso_assist), ("lock_cost", lock_cost)):
-            if not v >= 0:
-                raise ValueError(f"{name} must be >= 0, got {v}")
-        self.torso_assist, self.lock_cost = float(torso_assist), float(lock_cost)
+                 fall_termination: bool = False, lock=(), lock_cost: float = 0.0):
+        if not lock_cost >= 0:
+            raise ValueError(f"lock_cost must be >= 0, got {lock_cost}")
+        self.lock_cost = float(lock_cost)
         self.lock = self.lock_ranges(lock)
         self._locked = sorted(self.lock)
         super().__init__(render_mode, root_termination, fall_termination)
@@ -802,10 +800,6 @@ class PlanarHumanoid(PlanarRobot):
 
     def _build(self):
         super()._build()
-        if self.torso_assist > 0:
-            spring = pymunk.DampedRotarySpring(self.space.static_body, self.bodies[0], 0.0, self.torso_assist,
-                                               0.1 * self.torso_assist)
-            self.space.add(spring)
         if self.lock:
             limits = {c.b: c for c in self.space.constraints if isinstance(c, pymunk.RotaryLimitJoint)}
             for j, (lo, hi) in self.lock.items():

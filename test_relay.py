@@ -890,19 +890,6 @@ def test_robot_renders_rgb_array(env_id, cls):
     env.close()
 
 
-def test_humanoid_torso_assist_holds_the_pitch_and_switches_off():
-    def lean_after_zero_torque(assist):
-        env = gym.make("RelayPlanarHumanoid-v0", torso_assist=assist)
-        obs, _ = env.reset(seed=0)
-        for _ in range(250):
-            obs, *_ = env.step(np.zeros(10, np.float32))
-        return abs(obs[1])
-    assert lean_after_zero_torque(2000.0) < 0.1  # the sagittal-plane stand-in keeps the torso upright
-    assert lean_after_zero_torque(0.0) > 1.0  # without it the rag doll falls flat
-    with pytest.raises(ValueError, match="torso_assist"):
-        envs.PlanarHumanoid(torso_assist=-1.0)
-
-
 def test_humanoid_lock_holds_a_hinge_under_full_torque_and_frees_it_when_off():
     def knee_after_full_torque(lock):  # right knee (hinge 1) driven at -1 (bending) for 0.4 s from standing
         env = gym.make("RelayPlanarHumanoid-v0", lock=lock)

@@ -1,5 +1,6 @@
 """Humanoid walks (Appendix B.5) in MANUAL mode with a joint constraint that the free robot
-can return to, in place of relay.humanoid_task's torso-pitch assist:
+can return to: the probes behind relay.humanoid_task (`passive_arms` is that Task under another
+name) and its variants:
 
     python relay.py experiments/humanoid_lock.py --out runs/NAME --seed N      # train (the relay.py CLI)
     python experiments/humanoid_lock.py runs/NAME [--seed N]                    # the graph, node 0, node 1 alone
@@ -10,7 +11,8 @@ can return to, in place of relay.humanoid_task's torso-pitch assist:
     python relay.py experiments/humanoid_lock.py:arms_out --out runs/NAME --seed N      # from the arms anywhere
 
 Subtask 0 (the root) learns to walk with the hinges in LOCK narrowed to a range
-(envs.PlanarHumanoid's `lock` option; node 0 still outputs their torques). Inside the range
+(envs.PlanarHumanoid's `lock` option; node 0 still outputs their torques, which `lock_cost`
+charges: unpowered there, they do not swing the joints once the range is lifted). Inside the range
 the physics is the unconstrained robot's, so node 0's policy works under the real physics as
 long as those joints stay inside it. Subtask 1 (parent 0) learns under the real physics, from
 standing with the narrowed joints disturbed out of their range, to bring them back in while
