@@ -950,6 +950,19 @@ def test_passive_arms_charges_node_0_for_its_arm_commands_only():
     assert np.all(out.sigma_rho[arms] == 0.5) and np.all(out.sigma_rho[[13 + j for j in arms]] == 2.0)
 
 
+def test_humanoid_exits_fits_rho_1_to_the_first_state_outside_node_0s_zone():
+    import humanoid_exits
+    task = relay.get_task(str(HERE / "experiments" / "humanoid_lock.py") + ":passive_arms")
+    env = task.make_env()
+    torch.manual_seed(0)
+    agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], (8,), 0.0, 10.0)
+    node = relay.Node(task.mu_rho0, task.sigma_rho0, None, agent, v_bar=np.inf)  # an empty zone: it leaves at step 1
+    mu, sigma = humanoid_exits.zone_exits(task, node, n=4, seed=0)
+    starts = task.sample_states(task.mu_rho, task.sigma_rho, 4, np.random.default_rng(0))
+    first = np.array([np.r_[0.0, o[1]] for o in relay.execute(task, [node], starts, 0).obs])
+    assert np.allclose(mu, first.mean(0)) and np.all(sigma[1:] >= task.sigma_rho0[1:]) and sigma[0] == 0.0
+
+
 def test_an_episode_is_written_as_a_gif(tmp_path):
     pytest.importorskip("pygame")
     pytest.importorskip("PIL")
@@ -1141,8 +1154,10 @@ def run_script(script, *args):
 
 def test_every_experiment_script_says_how_to_run_it(capsys):
     import seeds
+    import humanoid_exits
     import humanoid_lock
-    for main in (baselines.main, render.main, chains.main, failures.main, humanoid_lock.main, seeds.parse_args):  # (seeds.main also installs a SIGTERM handler)
+    for main in (baselines.main, render.main, chains.main, failures.main, humanoid_lock.main, humanoid_exits.main,
+                 seeds.parse_args):  # (seeds.main also installs a SIGTERM handler)
         try:
             code = main(["--help"])
         except SystemExit as e:  # argparse's --help
