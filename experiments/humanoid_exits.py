@@ -54,9 +54,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     task, fit = humanoid_lock.passive_arms(), args.out / "exits.npz"
     try:
-        saved = json.loads((args.out / "graph.json").read_text())["nodes"] if (args.out / "graph.json").exists() else []
-        if not fit.exists():
-            graph = relay.learn_relay_networks(task, args.out, args.seed, resume=bool(saved), max_nodes=1)
+        if not fit.exists():  # node 0 (resumed if saved), then the fit
+            graph = relay.learn_relay_networks(task, args.out, args.seed, resume=True, max_nodes=1)
             mu, sigma = zone_exits(task, graph[0])
             np.savez(fit, mu=mu, sigma=sigma)
         d = np.load(fit)

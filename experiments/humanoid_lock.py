@@ -25,6 +25,7 @@ entry by ~0.05 rad/s; under the real physics a joint moving at 1 rad/s is then ~
 the trust test of node 0's zone (Task.trust_z = 4) and clipped (obs_clip 10) at its policy's
 input, so node 1 could never hand over and node 0 would see noise.
 """
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -45,10 +46,9 @@ ARMS = {name: r for name, r in LOCK.items() if "arm" in name}
 
 
 def lock_task(lock=LOCK, root_steps: int = 1_500_000, node_steps: int = 1_500_000, q_sigma: float = 0.5,
-              q_dot_sigma: float = 2.0, lock_cost: float = 0.0, **overrides) -> relay.Task:
+              q_dot_sigma: float = 2.0, **overrides) -> relay.Task:
     """The MANUAL humanoid with `lock` (envs.PlanarHumanoid's option) on for node 0 only; node 1
-    starts from rho_0 with the locked hinges' angle and velocity std raised to q_sigma, q_dot_sigma.
-    lock_cost > 0: each narrowed hinge's command costs node 0 lock_cost a^2 a step (envs.PlanarHumanoid's option)."""
+    starts from rho_0 with the locked hinges' angle and velocity std raised to q_sigma, q_dot_sigma."""
     cls = envs.PlanarHumanoid
     task = relay.robot_task("humanoid-lock", "RelayPlanarHumanoid-v0", cls, "standing", switching="any",
                             mode="manual", root_steps=root_steps, node_steps=node_steps, success_target=0.9,
@@ -58,8 +58,7 @@ def lock_task(lock=LOCK, root_steps: int = 1_500_000, node_steps: int = 1_500_00
     disturbed = task.sigma_rho0.copy()
     disturbed[[3 + j for j in locked]] = q_sigma
     disturbed[[6 + n + j for j in locked]] = q_dot_sigma
-    task.subtasks = [relay.Subtask(task.mu_rho0, task.sigma_rho0, None,
-                                   {"lock": dict(lock), **({"lock_cost": lock_cost} if lock_cost > 0 else {})}),
+    task.subtasks = [relay.Subtask(task.mu_rho0, task.sigma_rho0, None, {"lock": dict(lock)}),
                      relay.Subtask(task.mu_rho0, disturbed, 0, {})]
     return task
 
@@ -73,9 +72,10 @@ def arms() -> relay.Task:
 
 
 def passive_arms(lock_cost: float = 2.0) -> relay.Task:
-    """The arms narrowed for node 0, and their commands cost it lock_cost a^2 each: under the real physics
-    node 0 then leaves them hanging, where `arms`' node 0 swings them with torques it never needed."""
-    return lock_task(ARMS, lock_cost=lock_cost)
+    """relay.humanoid_task under this file's task name: the arms narrowed for node 0, and their commands cost
+    it lock_cost a^2 each, so that under the real physics node 0 leaves them hanging, where `arms`' node 0
+    swings them with torques it never needed."""
+    return dataclasses.replace(relay.humanoid_task(lock_cost), name="humanoid-lock")
 
 
 def arms_out() -> relay.Task:
@@ -89,7 +89,6 @@ def arms_out() -> relay.Task:
 def alone(folder: Path, seed: int = 0, n: int = 100, name: str = "task") -> None:
     """The graph saved in `folder`, and each node alone (re-parented to no parent, so nothing
     hands over), from the fresh starts relay.py's summary uses (seed + 7), under the real physics."""
-    import dataclasses
     t = {"task": task, "arms": arms, "passive_arms": passive_arms, "arms_out": arms_out}[name]()
     graph = relay.load_graph(t, Path(folder))
     ev = relay.evaluate(t, graph, seed + 7, n)
