@@ -42,8 +42,9 @@ class RelayError(Exception):
 # ---- Task: the MDP {S, A, r, T, rho, P} and the user's choices (rho_0, alpha, budgets) ---
 @dataclass
 class Subtask:
-    """A node given by the user (MANUAL mode): rho_k, its parent (None: a root), env options, budget."""
-    mu: np.ndarray
+    """A node given by the user (MANUAL mode): rho_k, its parent (None: a root), env options, budget.
+    mu None (ours): rho_k where the parent leaves its zone under these env options (`zone_exits`), sigma a floor."""
+    mu: np.ndarray | None
     sigma: np.ndarray
     parent: int | None
     env_kwargs: dict = field(default_factory=dict)
@@ -107,11 +108,7 @@ class Task:
 
     def difference(self, a, b, xp=np):
         """a - b with the angle entries wrapped to [-pi, pi) (numpy, or differentiable torch)."""
-        d = a - b
-        if not self.angles:
-            return d
-        mask = np.zeros(len(self.mu_rho), bool)
-        mask[list(self.angles)] = True
+        d, mask = a - b, np.isin(np.arange(len(self.mu_rho)), self.angles)
         if xp is np:
             return np.where(mask, np.arctan2(np.sin(d), np.cos(d)), d)
         return torch.where(torch.as_tensor(mask), torch.atan2(torch.sin(d), torch.cos(d)), d)
@@ -297,18 +294,6 @@ def node_seed(seed: int, k: int) -> int:
     """Every node has its own seed, so a resumed run trains exactly what it would have."""
     return seed * 1000 + 17 * k + 1
 
-def one_torch_thread(fn):
-    """`fn` on one torch thread (small policies: as fast as two, benchmark/ppo_vs_sb3.py)."""
-    @functools.wraps(fn)
-    def on_one_thread(*args, **kwargs):
-        threads, _ = torch.get_num_threads(), torch.set_num_threads(1)
-        try:
-            return fn(*args, **kwargs)
-        finally:
-            torch.set_num_threads(threads)
-    return on_one_thread
-
-@one_torch_thread
 def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray, parent: int | None, seed: int,
                log=print, budget: int | None = None, label: str | None = None, env_kwargs: dict | None = None,
                agent: Agent | None = None, on_update: Callable[[int], None] | None = None) -> Node:
@@ -391,7 +376,7 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
         log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%")
         if rate > best["rate"]:
             best.update(rate=rate, update=info["update"], snap=last["snap"])
-        if parent_data is not None:
+        if p is not None:
             refit_parent(task, graph, k, ro, parent_data, seed + info["update"])
         return last["streak"] >= 2
     try:
@@ -430,10 +415,9 @@ def handover_targets(task: Task, graph: list[Node], k: int, ro: Rollouts) -> tup
     pp = graph[p].parent
     X, Y = [np.zeros((0, ro.obs[0].shape[1]), np.float32)], [np.zeros(0)]
     for obs, act, rew, failed in zip(ro.obs, ro.active, ro.rewards, ro.failed):
-        tf = np.flatnonzero(act[:len(rew)] != k)
-        if not len(tf) or act[tf[0]] != p:
+        t = int(np.argmax(act[:len(rew)] != k))  # the first step node k was not in control, if any
+        if act[t] != p:
             continue
-        t = int(tf[0])
         out = np.flatnonzero(act[t:len(rew)] != p)
         end = t + int(out[0]) if len(out) else len(rew)
         handed_on = len(out) and pp is not None and act[end] == pp  # p handed over in turn: its Eq. 4 bonus
@@ -466,8 +450,8 @@ class Training:
         ev = evaluate(self.task, self.graph, self.seed + 100_000 + chain[-1], among=chain)
         self.graph[chain[-1]].check = float(ev.success.mean())
         self.finished()
-        self.log(f"{name} of {len(chain)} node(s): success from rho {100 * ev.success.mean():.0f}% "
-                 f"(mean return {ev.returns.mean():.1f})")
+        self.log(f"{name} of {len(chain)} node(s): success from rho {100 * ev.success.mean():.0f}% (mean return "
+                 f"{ev.returns.mean():.1f})")
         return self.graph[chain[-1]].check
 
     def next_rho(self, k: int) -> np.ndarray:
@@ -476,11 +460,9 @@ class Training:
         mu, info = solve_eq3(self.task, node)
         self.log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{len(self.graph)} = {np.round(mu, 3).tolist()}  V_{k} = "
                  f"{info['v']:.1f} (V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}"
-                 + (f" (re-solved inside the trust region, trust_z {self.task.trust_z:g})"
-                    if info["trust_resolved"] else ""))
+                 + f" (re-solved inside the trust region, trust_z {self.task.trust_z:g})" * info["trust_resolved"])
         return mu
 
-@one_torch_thread
 def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = False, max_nodes: int | None = None,
                          log=print, mode: str | None = None, curve=None, chains: int | None = None,
                          merge: bool = True) -> list[Node]:
@@ -503,11 +485,15 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
         log(f"resuming from {len(graph)} finished node(s) in {out}")
     out.mkdir(parents=True, exist_ok=True)
     run = Training(task, out, seed, log, mode, curve, merge if chains is not None else None, graph)
-    if mode == "manual":
-        return learn_manual(run, min(max_nodes or len(task.subtasks), len(task.subtasks)))
-    if chains is not None:
-        return learn_multi_relay_networks(run, chains, max_nodes or task.schedule.max_nodes)
-    return alg1(run, max_nodes or task.schedule.max_nodes)
+    threads, _ = torch.get_num_threads(), torch.set_num_threads(1)  # small policies: as fast as 2 (benchmark/)
+    try:
+        if mode == "manual":
+            return learn_manual(run, min(max_nodes or len(task.subtasks), len(task.subtasks)))
+        if chains is not None:
+            return learn_multi_relay_networks(run, chains, max_nodes or task.schedule.max_nodes)
+        return alg1(run, max_nodes or task.schedule.max_nodes)
+    finally:
+        torch.set_num_threads(threads)  # the caller's setting back
 
 def alg1(run: Training, max_nodes: int) -> list[Node]:
     """Alg. 1 LearnRelayNetworks, from the nodes `run` already has (resume)."""
@@ -530,13 +516,29 @@ def learn_manual(run: Training, max_nodes: int) -> list[Node]:
     task, graph = run.task, run.graph
     while not graph or not (run.check(list(range(len(graph))), "graph") >= task.schedule.success_target  # line 10
                             or len(graph) >= max_nodes):
-        k, st = len(graph), task.subtasks[len(graph)]
-        run.log(f"MANUAL subtask {k}: mu_rho_{k} = {np.round(st.mu, 3).tolist()}, parent {st.parent}, "
-                f"env options {st.env_kwargs}")
-        train_node(task, graph, st.mu, st.sigma, st.parent, node_seed(run.seed, k), run.log, budget=st.steps,
+        k, st, seed = len(graph), task.subtasks[len(graph)], node_seed(run.seed, len(graph))
+        mu, sigma = (st.mu, st.sigma) if st.mu is not None else zone_exits(task, graph, st, seed, run.log)
+        run.log(f"MANUAL subtask {k}: mu_rho_{k} = {np.round(mu, 3).tolist()}, parent {st.parent}, env {st.env_kwargs}")
+        train_node(task, graph, mu, sigma, st.parent, seed, run.log, budget=st.steps,
                    env_kwargs=st.env_kwargs, on_update=run.watch())
         run.finished(0)
     return graph
+
+def zone_exits(task: Task, graph: list[Node], st: Subtask, seed: int, log=print) -> tuple[np.ndarray, np.ndarray]:
+    """Ours, for mu None: N(mean, max(std, st.sigma)^2) of the first states outside the parent's zone in 2M rollouts
+    of it alone from rho under st's env options (the humanoid's node 1 corrects where node 0 deviates, Sec. 5)."""
+    if st.parent is None:
+        raise RelayError("a MANUAL subtask without mu needs a parent: its rho is where the parent leaves its zone")
+    p, n = graph[st.parent], 2 * task.schedule.threshold_samples
+    starts = task.sample_states(task.mu_rho, task.sigma_rho, n, np.random.default_rng(seed))
+    ro = execute(task, [dataclasses.replace(p, parent=None)], starts, seed, start_node=0, env_kwargs=st.env_kwargs)
+    exits = [s[1 + np.argmax(~z)] for o, s in zip(ro.obs, ro.states) if not (z := in_zone(task, p, o[1:])[0]).all()]
+    if not exits or exits[0] is None:
+        raise RelayError(f"node {st.parent} never left its zone from rho" if not exits else
+                         "a MANUAL subtask without mu needs the env's physical state: env.unwrapped.state")
+    log(f"MANUAL subtask {len(graph)}: rho from node {st.parent}'s first zone exits in {len(exits)} of {n} rollouts")
+    exits, lo, hi = np.array(exits, float), task.state_low, task.state_high
+    return np.clip(exits.mean(0), lo, hi), np.where(lo == hi, 0.0, np.maximum(exits.std(0), st.sigma))  # x fixed
 
 # ---- Alg. 2 LearnMultiRelayNetworks (Appendix A): chains, merged when D_KL < epsilon ---
 def learn_multi_relay_networks(run: Training, chains: int, max_nodes: int) -> list[Node]:
@@ -571,9 +573,8 @@ def learn_multi_relay_networks(run: Training, chains: int, max_nodes: int) -> li
     return graph
 
 def kl_gaussians(task: Task, mu0: np.ndarray, sigma0: np.ndarray, mu1: np.ndarray, sigma1: np.ndarray) -> float:
-    """D_KL(N(mu0, diag sigma0^2) || N(mu1, diag sigma1^2)), angles wrapped:
-        1/2 sum_i [ (sigma0_i / sigma1_i)^2 + (mu0_i - mu1_i)^2 / sigma1_i^2 - 1 - ln (sigma0_i / sigma1_i)^2 ].
-    With equal sigmas, epsilon = 0.5 merges means less than one std apart (Mahalanobis)."""
+    """D_KL(N(mu0, diag sigma0^2) || N(mu1, diag sigma1^2)) = 1/2 sum_i [ (sigma0_i / sigma1_i)^2 + (mu0_i - mu1_i)^2
+    / sigma1_i^2 - 1 - ln (sigma0_i / sigma1_i)^2 ], angles wrapped; epsilon 0.5: means < 1 std apart (equal sigmas)."""
     d = task.difference(np.asarray(mu0, float), np.asarray(mu1, float))
     s0, s1 = np.asarray(sigma0, float), np.asarray(sigma1, float)
     fixed = (s0 == 0) & (s1 == 0)  # no spread in either (the robots' x and y): left out, else 0/0
@@ -600,6 +601,7 @@ class Rollouts:
     active: list  # per episode (T+1,) index of the node in control
     rewards: list  # per episode (T,) rewards, relay bonus included
     starts: np.ndarray  # (B, d) the start states
+    states: list | None = None  # per episode (T+1, d) env states (env.unwrapped.state; None if it has none)
 
     start_obs = property(lambda self: np.array([o[0] for o in self.obs]))  # (B, obs_dim)
 
@@ -617,9 +619,9 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, env_
     env_list = [task.make_env(**env_kwargs) for _ in range(B)]
     obs = np.stack([task.reset_to(e, s, seed + i) for i, (e, s) in enumerate(zip(env_list, starts))]).astype(np.float32)
     active, alive = first(obs), np.ones(B, bool)
-    ret, disc, failed, handed = np.zeros(B), np.zeros(B), np.zeros(B, bool), np.zeros(B, bool)
+    ret, disc, failed, handed, t = np.zeros(B), np.zeros(B), np.zeros(B, bool), np.zeros(B, bool), 0
     obs_hist, act_hist, rew_hist = [[o.copy()] for o in obs], [[a] for a in active], [[] for _ in range(B)]
-    t = 0
+    state_hist = [[getattr(e.unwrapped, "state", None)] for e in env_list]  # the physical state, if the env has one
     while alive.any():
         stepped, env_end = alive.copy(), np.zeros(B, bool)
         actions = np.zeros((B, env_list[0].action_space.shape[0]), np.float32)
@@ -639,16 +641,17 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, env_
             disc[i] += gamma ** t * bonus[i]  # Eq. 4: alpha gamma^t V_parent(s_tf), t the step reaching s_tf
             rew_hist[i][-1] += bonus[i]
         failed, handed = failed | (ended & ends_fail), handed | (ended & (not ends_fail))  # T_0 ends: failures
-        env_end |= ended
         for i in np.flatnonzero(stepped):
             obs_hist[i].append(obs[i].copy())
             act_hist[i].append(active[i])
-        alive = stepped & ~env_end
+            state_hist[i].append(getattr(env_list[i].unwrapped, "state", None))
+        alive = stepped & ~(env_end | ended)
         t += 1
     for e in env_list:
         e.close()
     return Rollouts(ret, disc, failed, handed, task.success, [np.array(h) for h in obs_hist],
-                    [np.array(a) for a in act_hist], [np.array(r) for r in rew_hist], np.asarray(starts))
+                    [np.array(a) for a in act_hist], [np.array(r) for r in rew_hist], np.asarray(starts),
+                    [np.array(h) for h in state_hist])
 
 def rollout_node(task: Task, graph: list[Node], k: int, starts: np.ndarray, seed: int) -> Rollouts:
     """Node k alone under its T_k (Alg. 1 line 11), as PPO trains it: a hand-over pays Eq. 4, T_0 fails."""
@@ -772,13 +775,10 @@ def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "grap
         try:
             node = Node(**arrays({k: v for k, v in m.items() if k in names}), agent=None,
                         alg3=m.get("alg3") and arrays(m["alg3"]))
-            node.zone, file = None if node.zone is None else node.zone.reshape(-1, len(node.mu)), Path(out) / m["file"]
+            node.zone = None if node.zone is None else node.zone.reshape(-1, len(node.mu))
+            node.agent = Agent.load(Path(out) / m["file"])  # ValueError: not a readable agent checkpoint
         except (KeyError, TypeError, ValueError) as e:
             raise RelayError(f"{path}: corrupt node entry ({type(e).__name__}: {e})") from None
-        try:
-            node.agent = Agent.load(file)
-        except ValueError as e:
-            raise RelayError(str(e)) from None
         graph.append(node)
     if graph and graph[0].agent.obs_dim != (obs_dim := task.make_env().observation_space.shape[0]):
         raise RelayError(f"{path}: the saved policies observe {graph[0].agent.obs_dim} numbers, task {task.name!r} "
@@ -835,20 +835,21 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_count("--seed"), default=0, help="random seed (default 0)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its last finished node")
     p.add_argument("--evaluate", type=Path, metavar="DIR", help="re-evaluate the graph saved in DIR, no training")
-    p.add_argument("--episodes", type=_count("--episodes"), help="rollouts from rho of Alg. 1's checks and the "
-                   "final evaluation (default 100)")
+    p.add_argument("--episodes", type=_count("--episodes"), help="rollouts from rho per check (default 100)")
     p.add_argument("--max-nodes", type=_count("--max-nodes"), help="stop Alg. 1 after this many nodes")
     p.add_argument("--mode", choices=["auto", "manual"], help="Alg. 1 with Eq. 3, or the task's subtasks (MANUAL)")
     p.add_argument("--chains", type=_count("--chains"), help="Alg. 2: this many chains from the task's chain roots")
     p.add_argument("--no-merge", action="store_true", help="with --chains: never merge (the paper's Gamma')")
+    p.add_argument("--render", action="store_true", help="with --evaluate: DIR/graph.gif, labelled by node in control")
     return p
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    p = parser()
-    args = p.parse_args(argv)
+    args = (p := parser()).parse_args(argv)
     if args.no_merge and args.chains is None:
         p.error("--no-merge needs --chains N")
+    if args.render and args.evaluate is None:
+        p.error("--render needs --evaluate DIR")
     torch.set_num_threads(1)  # small networks: 1 thread is as fast as 2 (benchmark/ppo_vs_sb3.py)
     out = None
     try:
@@ -863,6 +864,10 @@ def main(argv=None) -> int:
                              + ("is a file, not a folder" if args.evaluate.exists() else "does not exist"))
         graph = load_graph(task, args.evaluate)  # --evaluate DIR
         print_summary(summary(task, graph, evaluate(task, graph, args.seed + 7), args.seed, None))
+        if args.render:  # the first of those starts, filmed (the GIF writer is a script beside this file)
+            sys.path.insert(0, str(Path(__file__).resolve().parent / "experiments"))
+            n = __import__("render").render_graph(task, graph, args.evaluate / "graph.gif", args.seed + 7)
+            print(f"{args.evaluate / 'graph.gif'}: one episode from rho, {n} frames, coloured by the node in control")
         return 0
     except RelayError as e:
         print(f"relay.py: error: {e}", file=sys.stderr)
@@ -935,8 +940,7 @@ def cartpole_task() -> Task:
         obs_of_state=envs.CartpoleSwingUp.observation_of_state, constraint=envs.CartpoleSwingUp.constraint,
         # state [x, theta, x_dot, theta_dot]; theta = 0 upright, pi hanging
         mu_rho=np.array([0.0, pi, 0.0, 0.0]), sigma_rho=np.full(4, 0.05),
-        # wide start distributions: a node's good zone lies inside the region it trained on, so the
-        # width of rho_k sets how far each Eq. 3 step can reach
+        # wide: a node's good zone lies inside the region it trained on, so rho_k's width sets Eq. 3's reach
         mu_rho0=np.zeros(4), sigma_rho0=wide, sigma_node=wide,
         # |x| <= 0.5: otherwise Eq. 3 lowers V most cheaply by pushing the cart towards the track end
         state_low=np.array([-0.5, -4.0, -5.0, -10.0]), state_high=np.array([0.5, 4.0, 5.0, 10.0]),
@@ -946,8 +950,7 @@ def cartpole_task() -> Task:
         schedule=Schedule(root_steps=200_000, node_steps=300_000, node_success=0.85), angles=(1,),
         # MANUAL mode (--mode manual, the paper's MANUAL baseline): upright -> horizontal -> hanging
         subtasks=[Subtask(np.array([0.0, a, 0.0, 0.0]), wide, p) for a, p in ((0.0, None), (pi / 2, 0), (pi, 1))],
-        # Alg. 2 (--chains 2): the first root leans right (theta < 0: towards +x), the second left,
-        # one-sided, so that each root's good zone lies on its side
+        # Alg. 2 (--chains 2): the roots lean right (theta < 0: towards +x) and left, one-sided: zones on their side
         alg2=Alg2(roots=[(np.array([0.0, -0.5, 0.0, 0.0]), one_sided), (np.array([0.0, 0.5, 0.0, 0.0]), one_sided)]))
 
 def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
@@ -977,15 +980,13 @@ def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
 
 def humanoid_task(lock_cost: float = 2.0) -> Task:
     """Humanoid walks (B.5), MANUAL: node 0 with the arms narrowed near hanging, each arm command costing lock_cost
-    a^2 (ours, for the sagittal-plane restriction); node 1 under the real physics from standing, the arms anywhere."""
+    a^2 (ours, for the sagittal-plane restriction); node 1 under the real physics from where node 0 leaves its zone."""
     arms = {"right_upper_arm": (-0.2, 0.2), "left_upper_arm": (-0.2, 0.2), "right_forearm": (0.0, 0.2),
             "left_forearm": (0.0, 0.2)}  # rad (envs.PlanarHumanoid's `lock`)
     task = robot_task("humanoid", "RelayPlanarHumanoid-v0", envs.PlanarHumanoid, "standing", switching="any",
                       mode="manual", root_steps=1_500_000, node_steps=1_500_000, success_target=0.9)
-    q, disturbed = [3 + j for j in envs.PlanarHumanoid.lock_ranges(arms)], task.sigma_rho0.copy()
-    disturbed[q], disturbed[[13 + i for i in q]] = 0.5, 2.0  # the arms' angle and velocity std (rad, rad/s)
     task.subtasks = [Subtask(task.mu_rho0, task.sigma_rho0, None, {"lock": arms, "lock_cost": lock_cost}),
-                     Subtask(task.mu_rho0, disturbed, 0, {})]
+                     Subtask(None, task.sigma_rho0, 0, {})]  # rho_1: where node 0 leaves its zone (`zone_exits`)
     return task
 
 TASKS: dict[str, Callable[[], Task]] = {

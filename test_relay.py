@@ -943,6 +943,7 @@ def test_passive_arms_charges_node_0_for_its_arm_commands_only():
     (charged.reset(seed=0), plain.reset(seed=0))
     assert charged.step(a)[1] - plain.step(a)[1] == pytest.approx(-2.0 * (0.25 + 1 + 0.0625 + 1))
     assert task.subtasks[1].env_kwargs == {}  # node 1: the real physics, no charge
+    assert relay.humanoid_task().subtasks[0].env_kwargs == node0  # relay.py's humanoid: the same node 0
     with pytest.raises(ValueError, match="lock_cost"):
         envs.PlanarHumanoid(lock_cost=-1.0)
     out = relay.get_task(str(HERE / "experiments" / "humanoid_lock.py") + ":arms_out")
@@ -950,17 +951,34 @@ def test_passive_arms_charges_node_0_for_its_arm_commands_only():
     assert np.all(out.sigma_rho[arms] == 0.5) and np.all(out.sigma_rho[[13 + j for j in arms]] == 2.0)
 
 
-def test_humanoid_exits_fits_rho_1_to_the_first_state_outside_node_0s_zone():
-    import humanoid_exits
-    task = relay.get_task(str(HERE / "experiments" / "humanoid_lock.py") + ":passive_arms")
+def test_a_subtask_without_mu_starts_where_its_parent_first_leaves_its_zone():
+    task = relay.configured(relay.humanoid_task(), threshold_samples=2)  # 2M = 4 rollouts
+    st = task.subtasks[1]
+    assert st.mu is None and st.parent == 0  # the humanoid's node 1
     env = task.make_env()
     torch.manual_seed(0)
     agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], (8,), 0.0, 10.0)
-    node = relay.Node(task.mu_rho0, task.sigma_rho0, None, agent, v_bar=np.inf)  # an empty zone: it leaves at step 1
-    mu, sigma = humanoid_exits.zone_exits(task, node, n=4, seed=0)
-    starts = task.sample_states(task.mu_rho, task.sigma_rho, 4, np.random.default_rng(0))
-    first = np.array([np.r_[0.0, o[1]] for o in relay.execute(task, [node], starts, 0).obs])
-    assert np.allclose(mu, first.mean(0)) and np.all(sigma[1:] >= task.sigma_rho0[1:]) and sigma[0] == 0.0
+    node = relay.Node(task.mu_rho0, task.sigma_rho0, None, agent)
+    obs = np.concatenate([o for o in relay.execute(task, [node], task.sample_states(
+        task.mu_rho, task.sigma_rho, 4, np.random.default_rng(0)), 0).obs])
+    node.v_bar = float(np.median(relay.value(node, obs)))  # a zone the rollouts leave and enter
+    mu, sigma = relay.zone_exits(task, [node], st, seed=0, log=lambda *_: None)
+    ro = relay.execute(task, [node], task.sample_states(task.mu_rho, task.sigma_rho, 4, np.random.default_rng(0)), 0)
+    first = []
+    for o, s in zip(ro.obs, ro.states):
+        out = [t for t in range(1, len(o)) if not relay.in_zone(task, node, o[t:t + 1])[0][0]]
+        if out:
+            first.append(s[out[0]])
+            np.testing.assert_allclose(s[out[0]][1:], o[out[0]], atol=1e-5)  # the state behind the observation
+    first = np.array(first)
+    assert len(first) >= 2 and mu[0] == 0.0 and sigma[0] == 0.0  # x: fixed by the box, not fitted
+    np.testing.assert_allclose(mu[1:], first.mean(0)[1:])
+    np.testing.assert_allclose(sigma[1:], np.maximum(first.std(0), st.sigma)[1:])
+    with pytest.raises(relay.RelayError, match="never left its zone"):
+        relay.zone_exits(dataclasses.replace(task, trust_z=np.inf, root_termination=None),
+                         [dataclasses.replace(node, v_bar=-np.inf)], st, seed=0)  # a zone that holds every state
+    with pytest.raises(relay.RelayError, match="needs a parent"):
+        relay.zone_exits(task, [node], dataclasses.replace(st, parent=None), seed=0)
 
 
 def test_an_episode_is_written_as_a_gif(tmp_path):
@@ -1154,9 +1172,8 @@ def run_script(script, *args):
 
 def test_every_experiment_script_says_how_to_run_it(capsys):
     import seeds
-    import humanoid_exits
     import humanoid_lock
-    for main in (baselines.main, render.main, chains.main, failures.main, humanoid_lock.main, humanoid_exits.main,
+    for main in (baselines.main, render.main, chains.main, failures.main, humanoid_lock.main,
                  seeds.parse_args):  # (seeds.main also installs a SIGTERM handler)
         try:
             code = main(["--help"])
@@ -1186,6 +1203,12 @@ def test_render_script_draws_the_graph_with_the_node_in_control(tmp_path):
     assert gif.n_frames > 100  # 400 steps, every 2nd
     corner = np.array(gif.convert("RGB"))[2, 2]  # the frame's border has the colour of the node in control
     assert tuple(corner) in [render.NODE_COLOURS[0], render.NODE_COLOURS[1]]
+    first = (tmp_path / "graph.gif").read_bytes()
+    (tmp_path / "graph.gif").unlink()
+    p = run_cli("cartpole", "--evaluate", str(tmp_path), "--episodes", "2", "--render")  # the same GIF, from relay.py
+    assert p.returncode == 0 and "graph.gif" in p.stdout and (tmp_path / "graph.gif").read_bytes() == first, p.stderr
+    p = run_cli("cartpole", "--render")
+    assert p.returncode == 2 and "--render needs --evaluate DIR" in p.stderr
     p = run_script("render.py", "cartpole", str(tmp_path / "nothing"))
     assert p.returncode == 2 and "does not exist" in p.stderr and "Traceback" not in p.stderr
 

@@ -1,12 +1,13 @@
 """Humanoid walks (Appendix B.5) in MANUAL mode with a joint constraint that the free robot
-can return to: the probes behind relay.humanoid_task (`passive_arms` is that Task under another
-name) and its variants:
+can return to: the probes behind relay.humanoid_task and its variants, and a report of any of
+their run folders (relay.humanoid_task's too, with --task humanoid):
 
     python relay.py experiments/humanoid_lock.py --out runs/NAME --seed N      # train (the relay.py CLI)
     python experiments/humanoid_lock.py runs/NAME [--seed N]                    # the graph, node 0, node 1 alone
+    python experiments/humanoid_lock.py runs/NAME --task humanoid [--seed N]    # a `python relay.py humanoid` run
     python relay.py experiments/humanoid_lock.py:arms --out runs/NAME --seed N # only the arms narrowed
     python experiments/humanoid_lock.py runs/NAME --task arms [--seed N]
-    python relay.py experiments/humanoid_lock.py:passive_arms --out runs/NAME --seed N  # arms; their commands cost
+    python relay.py experiments/humanoid_lock.py:passive_arms --out runs/NAME --seed N  # humanoid, node 1 standing
     python experiments/humanoid_lock.py runs/NAME --task passive_arms [--seed N]
     python relay.py experiments/humanoid_lock.py:arms_out --out runs/NAME --seed N      # from the arms anywhere
 
@@ -16,8 +17,9 @@ charges: unpowered there, they do not swing the joints once the range is lifted)
 the physics is the unconstrained robot's, so node 0's policy works under the real physics as
 long as those joints stay inside it. Subtask 1 (parent 0) learns under the real physics, from
 standing with the narrowed joints disturbed out of their range, to bring them back in while
-staying up and relay to node 0's good zone. Execution: unconstrained physics, non-parent
-switching (task.switching = "any").
+staying up and relay to node 0's good zone (relay.humanoid_task starts it instead where node 0
+leaves its zone under the real physics, relay.zone_exits). Execution: unconstrained physics,
+non-parent switching (task.switching = "any").
 
 Why a range and not a hinge locked at one angle (lo == hi, which `lock` also takes): a locked
 hinge has q_dot ~ 0 in all of node 0's data, so node 0's observation normaliser divides that
@@ -72,10 +74,12 @@ def arms() -> relay.Task:
 
 
 def passive_arms(lock_cost: float = 2.0) -> relay.Task:
-    """relay.humanoid_task under this file's task name: the arms narrowed for node 0, and their commands cost
-    it lock_cost a^2 each, so that under the real physics node 0 leaves them hanging, where `arms`' node 0
-    swings them with torques it never needed."""
-    return dataclasses.replace(relay.humanoid_task(lock_cost), name="humanoid-lock")
+    """relay.humanoid_task's node 0 (the arms narrowed, and their commands cost it lock_cost a^2 each, so that
+    under the real physics node 0 leaves them hanging, where `arms`' node 0 swings them with torques it never
+    needed) with `arms`' node 1: from standing with the arms disturbed, in place of where node 0 leaves its zone."""
+    task = dataclasses.replace(relay.humanoid_task(lock_cost), name="humanoid-lock")
+    task.subtasks[1] = arms().subtasks[1]
+    return task
 
 
 def arms_out() -> relay.Task:
@@ -89,7 +93,8 @@ def arms_out() -> relay.Task:
 def alone(folder: Path, seed: int = 0, n: int = 100, name: str = "task") -> None:
     """The graph saved in `folder`, and each node alone (re-parented to no parent, so nothing
     hands over), from the fresh starts relay.py's summary uses (seed + 7), under the real physics."""
-    t = {"task": task, "arms": arms, "passive_arms": passive_arms, "arms_out": arms_out}[name]()
+    t = {"task": task, "arms": arms, "passive_arms": passive_arms, "arms_out": arms_out,
+         "humanoid": relay.humanoid_task}[name]()
     graph = relay.load_graph(t, Path(folder))
     ev = relay.evaluate(t, graph, seed + 7, n)
     rows = [("graph", ev)] + [(f"node {k} alone", relay.execute(t, [dataclasses.replace(node, parent=None)],
@@ -111,7 +116,8 @@ def main(argv=None) -> int:
                       "the graph, and each node alone, from the same 100 starts.")
     p.add_argument("dir", type=Path, help="a run folder of python relay.py experiments/humanoid_lock.py")
     p.add_argument("--seed", type=relay._count("--seed"), default=0, help="the run's seed (default 0)")
-    p.add_argument("--task", choices=["task", "arms", "passive_arms", "arms_out"], default="task", help="the Task the run trained (default task)")
+    p.add_argument("--task", choices=["task", "arms", "passive_arms", "arms_out", "humanoid"], default="task",
+                   help="the Task the run trained (default task; humanoid: python relay.py humanoid)")
     args = p.parse_args(argv)
     try:
         alone(args.dir, args.seed, name=args.task)
