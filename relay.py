@@ -531,7 +531,7 @@ def zone_exits(task: Task, graph: list[Node], st: Subtask, seed: int, log=print)
         raise RelayError("a MANUAL subtask without mu needs a parent: its rho is where the parent leaves its zone")
     p, n = graph[st.parent], 2 * task.schedule.threshold_samples
     starts = task.sample_states(task.mu_rho, task.sigma_rho, n, np.random.default_rng(seed))
-    ro = execute(task, [dataclasses.replace(p, parent=None)], starts, seed, start_node=0, env_kwargs=st.env_kwargs)
+    ro = execute(task, [dataclasses.replace(p, parent=None)], starts, seed, 0, st.env_kwargs, states=True)
     exits = [s[1 + np.argmax(~z)] for o, s in zip(ro.obs, ro.states) if not (z := in_zone(task, p, o[1:])[0]).all()]
     if not exits or exits[0] is None:
         raise RelayError(f"node {st.parent} never left its zone from rho" if not exits else
@@ -601,7 +601,7 @@ class Rollouts:
     active: list  # per episode (T+1,) index of the node in control
     rewards: list  # per episode (T,) rewards, relay bonus included
     starts: np.ndarray  # (B, d) the start states
-    states: list | None = None  # per episode (T+1, d) env states (env.unwrapped.state; None if it has none)
+    states: list | None = None  # per episode (T+1, d) env.unwrapped.state if asked for (`execute(states=True)`)
 
     start_obs = property(lambda self: np.array([o[0] for o in self.obs]))  # (B, obs_dim)
 
@@ -611,17 +611,17 @@ class Rollouts:
         return np.array([self.judge(o, bool(f)) for o, f in zip(self.obs, self.failed)], bool)
 
 def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, env_kwargs: dict,
-              first: Callable, rule: Callable, ends_fail: bool = False) -> Rollouts:
+              first: Callable, rule: Callable, ends_fail: bool = False, states: bool = False) -> Rollouts:
     """Deterministic policies from `starts` (B, d), one env per episode in lockstep. `first(obs)`: the nodes
     in control (B,); after each step `rule(obs, active)`: (nodes next, episodes it ends, their bonus); an
-    end by the rule is a failure if `ends_fail` (T_0), else a hand-over."""
+    end by the rule is a failure if `ends_fail` (T_0), else a hand-over; `states`: keep env.unwrapped.state."""
     B, gamma, gen = len(starts), task.ppo.gamma, torch.Generator().manual_seed(seed)
     env_list = [task.make_env(**env_kwargs) for _ in range(B)]
     obs = np.stack([task.reset_to(e, s, seed + i) for i, (e, s) in enumerate(zip(env_list, starts))]).astype(np.float32)
     active, alive = first(obs), np.ones(B, bool)
     ret, disc, failed, handed, t = np.zeros(B), np.zeros(B), np.zeros(B, bool), np.zeros(B, bool), 0
     obs_hist, act_hist, rew_hist = [[o.copy()] for o in obs], [[a] for a in active], [[] for _ in range(B)]
-    state_hist = [[getattr(e.unwrapped, "state", None)] for e in env_list]  # the physical state, if the env has one
+    state_hist = [[getattr(e.unwrapped, "state", None) if states else None] for e in env_list]  # if the env has one
     while alive.any():
         stepped, env_end = alive.copy(), np.zeros(B, bool)
         actions = np.zeros((B, env_list[0].action_space.shape[0]), np.float32)
@@ -644,7 +644,7 @@ def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, env_
         for i in np.flatnonzero(stepped):
             obs_hist[i].append(obs[i].copy())
             act_hist[i].append(active[i])
-            state_hist[i].append(getattr(env_list[i].unwrapped, "state", None))
+            state_hist[i].append(getattr(env_list[i].unwrapped, "state", None) if states else None)
         alive = stepped & ~(env_end | ended)
         t += 1
     for e in env_list:
@@ -660,7 +660,7 @@ def rollout_node(task: Task, graph: list[Node], k: int, starts: np.ndarray, seed
                      lambda obs, active: (active, *hook(obs)), ends_fail=node.parent is None)
 
 def execute(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_node: int | None = None,
-            env_kwargs: dict | None = None, among: list[int] | None = None) -> Rollouts:
+            env_kwargs: dict | None = None, among: list[int] | None = None, states: bool = False) -> Rollouts:
     """Applying relay networks: from each start, at `start_node` or (the paper) the node of highest V(s),
     switching by `_switch` until T ends the episode. `among`: the entries it may use (an Alg. 2 chain's)."""
     if task.switching not in ("parent", "any", "max") or task.alg2.edge_choice not in ("value", "random"):
@@ -674,7 +674,7 @@ def execute(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_
             np.stack([value(graph[k], obs) for k in ks]), axis=0)], obs, np.ones(len(obs), bool), rng, allowed)
         return _switch(task, graph, active, obs, rng, allowed)
     return _rollouts(task, graph, starts, seed, env_kwargs or {}, first, lambda obs, active: (
-        _switch(task, graph, active, obs, rng, allowed), np.zeros(len(obs), bool), np.zeros(len(obs))))
+        _switch(task, graph, active, obs, rng, allowed), np.zeros(len(obs), bool), np.zeros(len(obs))), states=states)
 
 def evaluate(task: Task, graph: list[Node], seed: int, n: int | None = None, among: list[int] | None = None):
     """The graph (or the chain `among`) from the ORIGINAL rho on `n` seeded starts (default eval_episodes)."""

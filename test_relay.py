@@ -963,7 +963,9 @@ def test_a_subtask_without_mu_starts_where_its_parent_first_leaves_its_zone():
         task.mu_rho, task.sigma_rho, 4, np.random.default_rng(0)), 0).obs])
     node.v_bar = float(np.median(relay.value(node, obs)))  # a zone the rollouts leave and enter
     mu, sigma = relay.zone_exits(task, [node], st, seed=0, log=lambda *_: None)
-    ro = relay.execute(task, [node], task.sample_states(task.mu_rho, task.sigma_rho, 4, np.random.default_rng(0)), 0)
+    ro = relay.execute(task, [node], task.sample_states(task.mu_rho, task.sigma_rho, 4, np.random.default_rng(0)), 0,
+                       states=True)
+    assert relay.execute(task, [node], ro.starts[:1], 0).states[0][0] is None  # recorded only when asked for
     first = []
     for o, s in zip(ro.obs, ro.states):
         out = [t for t in range(1, len(o)) if not relay.in_zone(task, node, o[t:t + 1])[0][0]]
