@@ -343,9 +343,10 @@ def returns_to_go(rew: np.ndarray, tail: float, gamma: float) -> np.ndarray:
 
 def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: str, log=print,
                  on_update: Callable[[int], None] | None = None) -> None:
-    """PPO on the last node under T_k and Eq. 4. Ours: its chain is checked from rho_k every node_eval_every
-    updates (done: two checks >= node_success), each check refits V_parent (`refit_parent`), and the node
-    keeps the policy of its last check if done, else of its best (PPO runs peak and collapse), its parent as then."""
+    """PPO on the last node under T_k and Eq. 4. Ours: its chain is checked from rho_k every node_eval_every updates
+    in the task's physics (done: two checks >= node_success; a MANUAL subtask's env options train, never judge), each
+    check refits V_parent (`refit_parent`), and the node keeps the policy of its last check if done, else of its best
+    (PPO runs peak and collapse), its parent as then."""
     k, node, sch = len(graph) - 1, graph[-1], task.schedule
     p = None if node.parent is None else graph[node.parent]
     # the parent's own regression data, so that fitting it to hand-over states keeps its own rho
@@ -369,7 +370,7 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
                 log(line)
             return False
         starts = task.sample_states(node.mu, node.sigma, sch.node_eval_episodes, eval_rng)
-        ro = execute(task, graph, starts, seed + 2, start_node=k, env_kwargs=node.env_kwargs)  # in its own physics
+        ro = execute(task, graph, starts, seed + 2, start_node=k)  # in the graph's physics, not a subtask's own
         rate = float(ro.success.mean())
         last.update(rate=rate, update=info["update"], snap=(snapshot(node), snapshot(p) if p else None),
                     streak=last["streak"] + 1 if rate >= sch.node_success else 0)
@@ -966,9 +967,8 @@ def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
         name=name, make_env=lambda **kw: gym.make(env_id, disable_env_checker=True, fall_termination=True, **kw),
         obs_of_state=cls.observation_of_state, constraint=cls.resting_constraint, valid_state=cls.valid_state,
         mu_rho=starts[start], sigma_rho=per_entry(*[0.005] * 6), mu_rho0=starts["standing"], sigma_rho0=wider,
-        sigma_node=per_entry(0.0, 0.2, 0.2, 0.3, 1.0, 1.0),
         # gamma 0.998: V looks ~500 steps (4 s) ahead, not ~1 s; a robot can fall seconds after a hand-over
-        ppo=PPOConfig(gamma=0.998),
+        sigma_node=per_entry(0.0, 0.2, 0.2, 0.3, 1.0, 1.0), ppo=PPOConfig(gamma=0.998),
         state_low=np.array([0.0, 0.0, -math.pi, *q_lo, -3.0, -3.0, -10.0, *[-15.0] * n]),
         state_high=np.array([0.0, 2.0, math.pi, *q_hi, 3.0, 3.0, 10.0, *[15.0] * n]),
         root_termination=lambda obs: cls.root_failed(np.hstack([np.zeros((len(obs), 1)), obs])),
