@@ -1059,6 +1059,23 @@ def test_manual_mode_trains_the_listed_subtasks_under_their_env_options(tmp_path
         relay.learn_relay_networks(small_task(subtasks=None), tmp_path / "x", mode="manual")
 
 
+def test_a_node_is_checked_in_the_tasks_physics_not_its_subtasks_env(tmp_path):
+    events = []  # env creations and log lines, in order
+
+    def make_env(**kw):
+        events.append(("env", dict(kw)))
+        return gym.make("RelayCartpoleSwingUp-v0", disable_env_checker=True, **{k: v for k, v in kw.items()
+                                                                             if k != "tag"})
+    task = small_task(make_env=make_env, success_target=2.0, subtasks=[
+        relay.Subtask(np.zeros(4), np.full(4, 0.1), None, {"tag": "root"})])
+    relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda line: events.append(("log", line)),
+                               mode="manual", max_nodes=1)
+    first_check = next(i for i, (kind, text) in enumerate(events) if kind == "log" and "chain success" in text)
+    assert {"tag": "root"} in [e[1] for e in events[:first_check] if e[0] == "env"]  # PPO trained in its own env
+    n = task.schedule.node_eval_episodes
+    assert events[first_check - n:first_check] == [("env", {})] * n  # its check: the original env, one per start
+
+
 def test_non_parent_switching_goes_to_the_highest_value_when_the_state_leaves_the_zone():
     task = relay.cartpole_task()
     graph = two_node_graph(task, 0.0)  # V_0 increases with cos(theta); V_1 is its mirror image
