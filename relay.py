@@ -370,7 +370,7 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
                 log(line)
             return False
         starts = task.sample_states(node.mu, node.sigma, sch.node_eval_episodes, eval_rng)
-        ro = execute(task, graph, starts, seed + 2, start_node=k)  # in the graph's physics, not a subtask's own
+        ro = execute(task, graph, starts, seed + 2, start_node=k)  # in the task's physics, not a subtask's own
         rate = float(ro.success.mean())
         last.update(rate=rate, update=info["update"], snap=(snapshot(node), snapshot(p) if p else None),
                     streak=last["streak"] + 1 if rate >= sch.node_success else 0)

@@ -1035,13 +1035,18 @@ def test_cli_stops_on_nan_with_a_message_and_keeps_finished_nodes(tmp_path, caps
 
 
 # ------------------------------------------------------------------ MANUAL mode, non-parent switching, video
-def test_manual_mode_trains_the_listed_subtasks_under_their_env_options(tmp_path):
-    made = []
-
-    def make_env(**kw):  # the real cartpole; remembers which options each env was made with
-        made.append(dict(kw))
+def recording_cartpole(record):
+    """make_env for the real cartpole that calls record(options) for each env made; a "tag" option is only recorded."""
+    def make_env(**kw):
+        record(dict(kw))
         return gym.make("RelayCartpoleSwingUp-v0", disable_env_checker=True, **{k: v for k, v in kw.items()
                                                                              if k != "tag"})
+    return make_env
+
+
+def test_manual_mode_trains_the_listed_subtasks_under_their_env_options(tmp_path):
+    made = []
+    make_env = recording_cartpole(made.append)  # remembers which options each env was made with
     child_mu = np.array([0.0, 1.5, 0.0, 0.0])
     task = small_task(make_env=make_env, success_target=2.0, subtasks=[
         relay.Subtask(np.zeros(4), np.full(4, 0.1), None, {"tag": "root"}, steps=128),
@@ -1061,12 +1066,7 @@ def test_manual_mode_trains_the_listed_subtasks_under_their_env_options(tmp_path
 
 def test_a_node_is_checked_in_the_tasks_physics_not_its_subtasks_env(tmp_path):
     events = []  # env creations and log lines, in order
-
-    def make_env(**kw):
-        events.append(("env", dict(kw)))
-        return gym.make("RelayCartpoleSwingUp-v0", disable_env_checker=True, **{k: v for k, v in kw.items()
-                                                                             if k != "tag"})
-    task = small_task(make_env=make_env, success_target=2.0, subtasks=[
+    task = small_task(make_env=recording_cartpole(lambda kw: events.append(("env", kw))), success_target=2.0, subtasks=[
         relay.Subtask(np.zeros(4), np.full(4, 0.1), None, {"tag": "root"})])
     relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda line: events.append(("log", line)),
                                mode="manual", max_nodes=1)
