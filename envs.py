@@ -823,6 +823,110 @@ class PlanarHumanoid(PlanarRobot):
         super()._set_state(s)
 
 
+class LateralHumanoid(PlanarHumanoid):
+    """
+    ## Description
+    The humanoid of Appendix B.5 reduced to the sagittal plane plus one frontal-plane degree of
+    freedom: `PlanarHumanoid` and a lean `phi` out of the sagittal plane, an inverted pendulum
+    about the feet that the robot balances with a lateral command `a_lat`,
+    `phi'' = lean_omega^2 sin(phi) - lean_damping phi' + lean_gain a_lat` (semi-implicit Euler at
+    the physics substeps). The lean does not act on the planar bodies.
+
+    The paper's node 0 learns to walk with the motion held on the sagittal plane. `plane=True` is
+    that constraint: the plane holds phi, `phi'' = -plane_k phi - 2 sqrt(plane_k) phi' +
+    plane_noise * white noise` (critically damped, std ~0.02 rad, 0.1 rad/s), and a_lat does nothing,
+    so a policy trained there meets small leans it cannot learn to balance. Lifted, the lean falls
+    unless a_lat holds it, and a robot brought back near phi = 0 is where the held gait works again.
+
+    The arms are narrowed to `arms` (PlanarHumanoid's `lock`, in both physics: a gait does not
+    need them, and the same ranges in both leave node 0 no stop of its own to lean on).
+
+    ## Action Space
+    `Box(-1, 1, (11,), float32)`: PlanarHumanoid's 10 commands, then a_lat.
+
+    ## Observation Space
+    `Box(-inf, inf, (27,), float32)`: PlanarHumanoid's 25 entries, then phi (rad), phi' (rad/s).
+
+    ## Rewards
+    PlanarHumanoid's, `- lean_cost * a_lat^2 - 0.2 |phi|` (B.5's -0.2 |c_y|, with c_y ~ 1 m * phi).
+
+    ## Starting State
+    PlanarHumanoid's, with phi, phi' uniform in [-0.005, 0.005]; or exactly `options["state"]` (28 numbers).
+
+    ## Episode End
+    PlanarHumanoid's, where "up" also needs |phi| < phi_max (0.5 rad) and the root also fails at |phi| >= phi_max.
+
+    ## Arguments
+    `gymnasium.make("RelayLateralHumanoid-v0", render_mode=None, root_termination=False,
+    fall_termination=False, lock=LateralHumanoid.arms, lock_cost=0.0, plane=False)`.
+
+    ## Version History
+    v0: first version; the lean's constants are round numbers (a 1.5 rad/s fall rate is a 4.4 m
+    pendulum's), not a published model.
+    """
+
+    lean_omega, lean_damping, lean_gain, lean_cost, phi_max = 1.5, 0.5, 4.0, 1.0, 0.5
+    plane_k, plane_noise = 25.0, 0.45
+    arms = {"right_upper_arm": (-0.2, 0.2), "left_upper_arm": (-0.2, 0.2), "right_forearm": (0.0, 0.2),
+            "left_forearm": (0.0, 0.2)}  # rad: shoulders near hanging, elbows nearly straight
+
+    def __init__(self, render_mode: str | None = None, root_termination: bool = False,
+                 fall_termination: bool = False, lock=arms, lock_cost: float = 0.0, plane: bool = False):
+        self.phi, self.phi_dot, self.plane = 0.0, 0.0, bool(plane)
+        super().__init__(render_mode, root_termination, fall_termination, lock, lock_cost)
+        self.action_space = spaces.Box(-1.0, 1.0, (self.n_joints + 1,), np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (2 * (3 + self.n_joints) + 1,), np.float32)
+
+    @property
+    def state(self) -> np.ndarray:
+        return np.concatenate([super().state, [self.phi, self.phi_dot]])
+
+    @classmethod
+    def named_starts(cls) -> dict:
+        return {k: np.concatenate([v, [0.0, 0.0]]) for k, v in PlanarHumanoid.named_starts().items()}
+
+    def _set_state(self, s):
+        super()._set_state(np.asarray(s, float)[:-2])
+        self.phi, self.phi_dot = float(s[-2]), float(s[-1])
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.n_joints + 1), -1.0, 1.0)
+        h = self.dt / self.substeps
+        for _ in range(self.substeps):  # semi-implicit Euler
+            if self.plane:  # held: a_lat has no effect, phi is noise the policy cannot steer
+                acc = (-self.plane_k * self.phi - 2 * math.sqrt(self.plane_k) * self.phi_dot
+                       + self.plane_noise * self.np_random.normal() / math.sqrt(h))
+            else:
+                acc = self.lean_omega ** 2 * math.sin(self.phi) - self.lean_damping * self.phi_dot + self.lean_gain * a[-1]
+            self.phi_dot += h * acc
+            self.phi += h * self.phi_dot
+        obs, reward, terminated, truncated, info = super().step(a[:-1])
+        return obs, reward - self.lean_cost * a[-1] ** 2 - 0.2 * abs(self.phi), terminated, truncated, info
+
+    @classmethod
+    def up(cls, obs: np.ndarray) -> np.ndarray:
+        return PlanarHumanoid.up(obs) & (np.abs(obs[:, -2]) < cls.phi_max)
+
+    @classmethod
+    def root_failed(cls, state) -> np.ndarray:
+        return PlanarHumanoid.root_failed(state) | (np.abs(state[..., -2]) >= cls.phi_max)
+
+    @property
+    def obs_names(self) -> list[str]:
+        return super().obs_names + ["phi [rad]", "phi'"]
+
+    def _present(self, pygame, surf):
+        """The planar picture plus the lean seen from the front (bottom right): a pole at phi, red past phi_max,
+        its feet marked with the plane's limits +-phi_max."""
+        W, H = surf.get_size()
+        base, length = (W - 40, H - 45), 60
+        for end, colour in ((self.phi_max, (200, 200, 200)), (-self.phi_max, (200, 200, 200)), (self.phi, None)):
+            tip = (base[0] + length * math.sin(end), base[1] - length * math.cos(end))
+            fallen = abs(self.phi) >= self.phi_max
+            pygame.draw.line(surf, colour or ((200, 40, 40) if fallen else (70, 110, 200)), base, tip, 2 if colour else 6)
+        return super()._present(pygame, surf)
+
+
 def record_episode(env: gym.Env, policy, path, max_steps: int = 1000, every: int = 2, fps: int = 30,
                    seed: int | None = None, options: dict | None = None) -> int:
     """Run `policy(obs) -> action` in an env made with render_mode="rgb_array" and write every
@@ -848,3 +952,4 @@ gym.register(id="RelayCartpoleSwingUp-v0", entry_point=f"{__name__}:CartpoleSwin
 gym.register(id="RelayHopper-v0", entry_point=f"{__name__}:Hopper", max_episode_steps=1000)
 gym.register(id="RelayWalker2D-v0", entry_point=f"{__name__}:Walker2D", max_episode_steps=1000)
 gym.register(id="RelayPlanarHumanoid-v0", entry_point=f"{__name__}:PlanarHumanoid", max_episode_steps=1000)
+gym.register(id="RelayLateralHumanoid-v0", entry_point=f"{__name__}:LateralHumanoid", max_episode_steps=1000)

@@ -35,20 +35,18 @@ import torch
 import envs
 from ppo import PPO, Agent, NonFiniteError, PPOConfig, fit_value
 
-
 class RelayError(Exception):
     """A user-facing error: printed as one line, exit code 2."""
 
 # ---- Task: the MDP {S, A, r, T, rho, P} and the user's choices (rho_0, alpha, budgets) ---
 @dataclass
 class Subtask:
-    """A node given by the user (MANUAL mode): rho_k, its parent (None: a root), env options, budget.
+    """A node given by the user (MANUAL mode): rho_k, its parent (None: a root), env options.
     mu None (ours): rho_k where the parent leaves its zone under these env options (`zone_exits`), sigma a floor."""
     mu: np.ndarray | None
     sigma: np.ndarray
     parent: int | None
     env_kwargs: dict = field(default_factory=dict)
-    steps: int | None = None
 
 @dataclass
 class Schedule:
@@ -344,7 +342,7 @@ def returns_to_go(rew: np.ndarray, tail: float, gamma: float) -> np.ndarray:
 def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: str, log=print,
                  on_update: Callable[[int], None] | None = None) -> None:
     """PPO on the last node under T_k and Eq. 4. Ours: its chain is checked from rho_k every node_eval_every updates
-    in the task's physics (done: two checks >= node_success; a MANUAL subtask's env options train, never judge), each
+    in node k's physics (a MANUAL subtask's env options; done: two checks >= node_success), each
     check refits V_parent (`refit_parent`), and the node keeps the policy of its last check if done, else of its best
     (PPO runs peak and collapse), its parent as then."""
     k, node, sch = len(graph) - 1, graph[-1], task.schedule
@@ -370,7 +368,7 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
                 log(line)
             return False
         starts = task.sample_states(node.mu, node.sigma, sch.node_eval_episodes, eval_rng)
-        ro = execute(task, graph, starts, seed + 2, start_node=k)  # in the task's physics, not a subtask's own
+        ro = execute(task, graph, starts, seed + 2, start_node=k, env_kwargs=node.env_kwargs)  # in node k's physics
         rate = float(ro.success.mean())
         last.update(rate=rate, update=info["update"], snap=(snapshot(node), snapshot(p) if p else None),
                     streak=last["streak"] + 1 if rate >= sch.node_success else 0)
@@ -513,15 +511,14 @@ def alg1(run: Training, max_nodes: int) -> list[Node]:
     return graph
 
 def learn_manual(run: Training, max_nodes: int) -> list[Node]:
-    """MANUAL (paper, Sec. 4.2): Alg. 1's loop with node k's rho_k, parent, env and budget from subtasks[k]."""
+    """MANUAL (paper, Sec. 4.2): Alg. 1's loop with node k's rho_k, parent and env from subtasks[k]."""
     task, graph = run.task, run.graph
     while not graph or not (run.check(list(range(len(graph))), "graph") >= task.schedule.success_target  # line 10
                             or len(graph) >= max_nodes):
         k, st, seed = len(graph), task.subtasks[len(graph)], node_seed(run.seed, len(graph))
         mu, sigma = (st.mu, st.sigma) if st.mu is not None else zone_exits(task, graph, st, seed, run.log)
         run.log(f"MANUAL subtask {k}: mu_rho_{k} = {np.round(mu, 3).tolist()}, parent {st.parent}, env {st.env_kwargs}")
-        train_node(task, graph, mu, sigma, st.parent, seed, run.log, budget=st.steps,
-                   env_kwargs=st.env_kwargs, on_update=run.watch())
+        train_node(task, graph, mu, sigma, st.parent, seed, run.log, env_kwargs=st.env_kwargs, on_update=run.watch())
         run.finished(0)
     return graph
 
@@ -978,16 +975,19 @@ def robot_task(name: str, env_id: str, cls, start: str, **overrides) -> Task:
         # Alg. 2 (--chains 2, the paper's hopper): the first root leans back (theta > 0), the second forward
         alg2=Alg2(roots=[(starts["standing"] + lean, wider), (starts["standing"] - lean, wider)])), **overrides)
 
-def humanoid_task(lock_cost: float = 2.0) -> Task:
-    """Humanoid walks (B.5), MANUAL: node 0 with the arms narrowed near hanging, each arm command costing lock_cost
-    a^2 (ours, for the sagittal-plane restriction); node 1 under the real physics from where node 0 leaves its zone."""
-    arms = {"right_upper_arm": (-0.2, 0.2), "left_upper_arm": (-0.2, 0.2), "right_forearm": (0.0, 0.2),
-            "left_forearm": (0.0, 0.2)}  # rad (envs.PlanarHumanoid's `lock`)
-    task = robot_task("humanoid", "RelayPlanarHumanoid-v0", envs.PlanarHumanoid, "standing", switching="any",
+def humanoid_task() -> Task:
+    """Humanoid walks (B.5), MANUAL: node 0 with the lean phi held by the sagittal plane (envs.LateralHumanoid's
+    `plane`); node 1 under the real physics from where node 0 leaves its zone, with phi's std at least 0.15 rad."""
+    cls, lean = envs.LateralHumanoid, {"mu_rho": (0, 0), "sigma_rho": (0.005, 0.005), "mu_rho0": (0, 0), "sigma_rho0":
+            (0.01, 0.05), "sigma_node": (0.05, 0.2), "state_low": (-0.5, -5.0), "state_high": (0.5, 5.0)}  # [phi, phi']
+    task = robot_task("humanoid", "RelayLateralHumanoid-v0", envs.PlanarHumanoid, "standing", switching="any",
                       mode="manual", root_steps=1_500_000, node_steps=1_500_000, success_target=0.9)
-    task.subtasks = [Subtask(task.mu_rho0, task.sigma_rho0, None, {"lock": arms, "lock_cost": lock_cost}),
-                     Subtask(None, task.sigma_rho0, 0, {})]  # rho_1: where node 0 leaves its zone (`zone_exits`)
-    return task
+    lean = {name: np.r_[getattr(task, name), entries] for name, entries in lean.items()}
+    # rho_1 (`zone_exits`) floors phi's std: exits lie on both sides, and their mean phi ~ 0 is inside node 0's zone
+    return dataclasses.replace(task, **lean, success=cls.success_rule(), measures={"distance": cls.forward_distance,
+        "time_up": cls.time_up}, subtasks=[Subtask(lean["mu_rho0"], lean["sigma_rho0"], None, {"plane": True}),
+                                           Subtask(None, np.r_[task.sigma_rho0, 0.15, 0.5], 0)],
+        root_termination=lambda obs: cls.root_failed(np.hstack([np.zeros((len(obs), 1)), obs])))
 
 TASKS: dict[str, Callable[[], Task]] = {
     "cartpole": cartpole_task, "hopper": lambda: robot_task("hopper", "RelayHopper-v0", envs.Hopper, "supine"),

@@ -913,6 +913,50 @@ def test_humanoid_lock_holds_a_hinge_under_full_torque_and_frees_it_when_off():
             envs.PlanarHumanoid(lock=bad)
 
 
+def test_lateral_humanoid_passes_gymnasium_check_env_held_and_free():
+    for plane in (False, True):
+        check_env(envs.LateralHumanoid(plane=plane), skip_render_check=True)
+    env = gym.make("RelayLateralHumanoid-v0").unwrapped
+    assert env.action_space.shape == (11,) and env.observation_space.shape == (27,) and env.lock  # arms narrowed
+
+
+def lean_run(plane, a_lat, steps=150, start=0.05):
+    """phi per step from standing with phi = start, the planar commands 0 and a_lat(phi, phi') as the 11th."""
+    env = envs.LateralHumanoid(plane=plane)
+    env.reset(seed=0, options={"state": np.r_[envs.LateralHumanoid.named_starts()["standing"][:-2], start, 0.0]})
+    phi, rewards = [], []
+    for _ in range(steps):
+        obs, r, *_ = env.step(np.r_[np.zeros(10), a_lat(*env.state[-2:])].astype(np.float32))
+        phi.append(obs[-2])
+        rewards.append(r)
+    return np.array(phi), np.array(rewards)
+
+
+def test_the_lean_falls_unless_a_lat_holds_it_and_the_plane_holds_it_whatever_a_lat_commands():
+    free, _ = lean_run(False, lambda phi, phi_dot: 0.0, steps=400)
+    assert free[-1] > 0.5  # the real physics: an inverted pendulum, it falls
+    held, _ = lean_run(False, lambda phi, phi_dot: -2.0 * phi - 1.0 * phi_dot)
+    assert np.abs(held).max() <= 0.05 + 1e-6 and abs(held[-1]) < 0.01  # a_lat's feedback brings it back
+    plane_push, r_push = lean_run(True, lambda phi, phi_dot: 1.0)
+    plane_none, r_none = lean_run(True, lambda phi, phi_dot: 0.0)
+    np.testing.assert_array_equal(plane_push, plane_none)  # under the plane a_lat does nothing ...
+    assert np.abs(plane_none[50:]).max() < 0.1 and np.std(plane_none[50:]) > 0.002  # ... phi is held, with play
+    np.testing.assert_allclose(r_push - r_none, -envs.LateralHumanoid.lean_cost)  # but its command is charged
+    obs = np.zeros((2, 27), np.float32)
+    obs[:, 0], obs[:, -2] = 1.3, (0.4, 0.6)  # standing height, phi inside and past phi_max
+    assert envs.LateralHumanoid.up(obs).tolist() == [True, False]
+    assert envs.LateralHumanoid.root_failed(np.hstack([np.zeros((2, 1)), obs])).tolist() == [False, True]
+
+
+def test_relay_py_humanoid_holds_node_0_on_the_plane_and_lifts_it_for_node_1():
+    task = relay.humanoid_task()
+    (held, free) = task.subtasks
+    assert task.mode == "manual" and task.switching == "any" and held.env_kwargs == {"plane": True}
+    assert free.mu is None and free.parent == 0 and free.env_kwargs == {}  # rho_1: where node 0 leaves its zone
+    assert free.sigma[-2] >= 0.15 and len(task.mu_rho) == len(task.make_env().unwrapped.state) == 28
+    assert task.make_env(**held.env_kwargs).unwrapped.plane and not task.make_env().unwrapped.plane
+
+
 def test_the_half_sigma_node_probe_changes_only_sigma_node():
     for name, built_in in (("walker", "walker"), ("walker_push", "walker-push"), ("hopper", "hopper")):
         probe, task = relay.get_task(f"{HERE / 'experiments' / 'half_sigma_node.py'}:{name}"), relay.TASKS[built_in]()
@@ -943,7 +987,6 @@ def test_passive_arms_charges_node_0_for_its_arm_commands_only():
     (charged.reset(seed=0), plain.reset(seed=0))
     assert charged.step(a)[1] - plain.step(a)[1] == pytest.approx(-2.0 * (0.25 + 1 + 0.0625 + 1))
     assert task.subtasks[1].env_kwargs == {}  # node 1: the real physics, no charge
-    assert relay.humanoid_task().subtasks[0].env_kwargs == node0  # relay.py's humanoid: the same node 0
     with pytest.raises(ValueError, match="lock_cost"):
         envs.PlanarHumanoid(lock_cost=-1.0)
     out = relay.get_task(str(HERE / "experiments" / "humanoid_lock.py") + ":arms_out")
@@ -1048,8 +1091,8 @@ def test_manual_mode_trains_the_listed_subtasks_under_their_env_options(tmp_path
     made = []
     make_env = recording_cartpole(made.append)  # remembers which options each env was made with
     child_mu = np.array([0.0, 1.5, 0.0, 0.0])
-    task = small_task(make_env=make_env, success_target=2.0, subtasks=[
-        relay.Subtask(np.zeros(4), np.full(4, 0.1), None, {"tag": "root"}, steps=128),
+    task = small_task(make_env=make_env, success_target=2.0, root_steps=128, subtasks=[
+        relay.Subtask(np.zeros(4), np.full(4, 0.1), None, {"tag": "root"}),
         relay.Subtask(child_mu, np.full(4, 0.2), 0, {"tag": "child"})])
     graph = relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda *_: None, mode="manual", max_nodes=5)
     assert len(graph) == 2 and graph[1].parent == 0  # the listed subtasks, however many nodes are allowed
@@ -1064,7 +1107,7 @@ def test_manual_mode_trains_the_listed_subtasks_under_their_env_options(tmp_path
         relay.learn_relay_networks(small_task(subtasks=None), tmp_path / "x", mode="manual")
 
 
-def test_a_node_is_checked_in_the_tasks_physics_not_its_subtasks_env(tmp_path):
+def test_a_node_is_trained_and_checked_in_its_subtasks_env(tmp_path):
     events = []  # env creations and log lines, in order
     task = small_task(make_env=recording_cartpole(lambda kw: events.append(("env", kw))), success_target=2.0, subtasks=[
         relay.Subtask(np.zeros(4), np.full(4, 0.1), None, {"tag": "root"})])
@@ -1073,7 +1116,7 @@ def test_a_node_is_checked_in_the_tasks_physics_not_its_subtasks_env(tmp_path):
     first_check = next(i for i, (kind, text) in enumerate(events) if kind == "log" and "chain success" in text)
     assert {"tag": "root"} in [e[1] for e in events[:first_check] if e[0] == "env"]  # PPO trained in its own env
     n = task.schedule.node_eval_episodes
-    assert events[first_check - n:first_check] == [("env", {})] * n  # its check: the original env, one per start
+    assert events[first_check - n:first_check] == [("env", {"tag": "root"})] * n  # its check: one per start
 
 
 def test_non_parent_switching_goes_to_the_highest_value_when_the_state_leaves_the_zone():
@@ -1234,10 +1277,7 @@ def test_render_script_draws_the_graph_with_the_node_in_control(tmp_path):
 
 # ------------------------------------------------------------------ baselines and analyses (paper, Experiments)
 def tiny_compare_task():
-    task = small_task(success_target=2.0)  # never done: every run builds max_nodes = 2 nodes
-    for st in task.subtasks:
-        st.steps = 256
-    return task
+    return small_task(success_target=2.0)  # never done: every run builds max_nodes = 2 nodes
 
 
 @pytest.fixture(scope="module")

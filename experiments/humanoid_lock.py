@@ -1,6 +1,7 @@
 """Humanoid walks (Appendix B.5) in MANUAL mode with a joint constraint that the free robot
-can return to: the probes behind relay.humanoid_task and its variants, and a report of any of
-their run folders (relay.humanoid_task's too, with --task humanoid):
+can return to: the planar-humanoid probes that relay.humanoid_task's lateral lean
+(envs.LateralHumanoid) replaced, and a report of any run folder of theirs or of
+relay.humanoid_task's (--task humanoid): the graph, each node alone, who is in control:
 
     python relay.py experiments/humanoid_lock.py --out runs/NAME --seed N      # train (the relay.py CLI)
     python experiments/humanoid_lock.py runs/NAME [--seed N]                    # the graph, node 0, node 1 alone
@@ -17,8 +18,7 @@ charges: unpowered there, they do not swing the joints once the range is lifted)
 the physics is the unconstrained robot's, so node 0's policy works under the real physics as
 long as those joints stay inside it. Subtask 1 (parent 0) learns under the real physics, from
 standing with the narrowed joints disturbed out of their range, to bring them back in while
-staying up and relay to node 0's good zone (relay.humanoid_task starts it instead where node 0
-leaves its zone under the real physics, relay.zone_exits). Execution: unconstrained physics,
+staying up and relay to node 0's good zone. Execution: unconstrained physics,
 non-parent switching (task.switching = "any").
 
 Why a range and not a hinge locked at one angle (lo == hi, which `lock` also takes): a locked
@@ -74,11 +74,10 @@ def arms() -> relay.Task:
 
 
 def passive_arms(lock_cost: float = 2.0) -> relay.Task:
-    """relay.humanoid_task's node 0 (the arms narrowed, and their commands cost it lock_cost a^2 each, so that
-    under the real physics node 0 leaves them hanging, where `arms`' node 0 swings them with torques it never
-    needed) with `arms`' node 1: from standing with the arms disturbed, in place of where node 0 leaves its zone."""
-    task = dataclasses.replace(relay.humanoid_task(lock_cost), name="humanoid-lock")
-    task.subtasks[1] = arms().subtasks[1]
+    """`arms` with node 0's arm commands costing it lock_cost a^2 each, so that under the real physics node 0
+    leaves them hanging, where `arms`' node 0 swings them with torques it never needed."""
+    task = lock_task(ARMS)
+    task.subtasks[0] = relay.Subtask(task.mu_rho0, task.sigma_rho0, None, {"lock": dict(ARMS), "lock_cost": lock_cost})
     return task
 
 
