@@ -957,6 +957,20 @@ def test_relay_py_humanoid_holds_node_0_on_the_plane_and_lifts_it_for_node_1():
     assert task.make_env(**held.env_kwargs).unwrapped.plane and not task.make_env().unwrapped.plane
 
 
+def test_the_humanoid_report_gives_the_graph_each_node_alone_and_who_is_in_control(tmp_path, capsys):
+    import humanoid_lock
+    task = relay.humanoid_task()
+    torch.manual_seed(0)
+    graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, Agent(27, 11, (8,), -1.0, 10.0), v_bar=0.0),
+             relay.Node(task.mu_rho0, task.sigma_rho0, 0, Agent(27, 11, (8,), -1.0, 10.0), v_bar=0.0)]
+    relay.save_graph(task, graph, tmp_path, seed=0, mode="manual")
+    humanoid_lock.alone(tmp_path, seed=0, n=3, name="humanoid")
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split(":")[0].strip() for line in lines] == ["graph", "node 0 alone", "node 1 alone"]
+    assert all("fall sideways" in line and "success" in line for line in lines)
+    assert "control switched" in lines[0] and "times per episode" in lines[0]
+
+
 def test_the_half_sigma_node_probe_changes_only_sigma_node():
     for name, built_in in (("walker", "walker"), ("walker_push", "walker-push"), ("hopper", "hopper")):
         probe, task = relay.get_task(f"{HERE / 'experiments' / 'half_sigma_node.py'}:{name}"), relay.TASKS[built_in]()

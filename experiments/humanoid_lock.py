@@ -95,6 +95,7 @@ def alone(folder: Path, seed: int = 0, n: int = 100, name: str = "task") -> None
     t = {"task": task, "arms": arms, "passive_arms": passive_arms, "arms_out": arms_out,
          "humanoid": relay.humanoid_task}[name]()
     graph = relay.load_graph(t, Path(folder))
+    lean = isinstance(t.make_env().unwrapped, envs.LateralHumanoid)  # relay.humanoid_task's: phi is obs[:, -2]
     ev = relay.evaluate(t, graph, seed + 7, n)
     rows = [("graph", ev)] + [(f"node {k} alone", relay.execute(t, [dataclasses.replace(node, parent=None)],
                                                                 ev.starts, seed + 7)) for k, node in enumerate(graph)]
@@ -106,8 +107,10 @@ def alone(folder: Path, seed: int = 0, n: int = 100, name: str = "task") -> None
             switches = [np.count_nonzero(np.diff(a)) for a in acting]
             control = (f", nodes other than 0 in control {100 * np.mean(np.concatenate(acting) != 0):.0f}% of steps, "
                        f"control switched {np.mean(switches):.1f} times per episode (most {max(switches)})")
+        sideways = (f", {sum(np.abs(o[:, -2]).max() >= envs.LateralHumanoid.phi_max for o in ro.obs)} fall sideways"
+                    if lean else "")
         print(f"{name:>12}: success {100 * ro.success.mean():3.0f}%, mean return {ro.returns.mean():7.1f}, "
-              f"mean time up {m['mean_time_up']:.2f} s, mean distance {m['mean_distance']:.2f} m" + control)
+              f"mean time up {m['mean_time_up']:.2f} s, mean distance {m['mean_distance']:.2f} m" + sideways + control)
 
 
 def main(argv=None) -> int:
