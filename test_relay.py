@@ -961,14 +961,17 @@ def test_the_humanoid_report_gives_the_graph_each_node_alone_and_who_is_in_contr
     import humanoid_lock
     task = relay.humanoid_task()
     torch.manual_seed(0)
-    graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, Agent(27, 11, (8,), -1.0, 10.0), v_bar=0.0),
-             relay.Node(task.mu_rho0, task.sigma_rho0, 0, Agent(27, 11, (8,), -1.0, 10.0), v_bar=0.0)]
+    graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, Agent(27, 11, (8,), -1.0, 10.0), v_bar=1.0,
+                        env_kwargs={"plane": True}),
+             relay.Node(task.mu_rho0, task.sigma_rho0, 0, Agent(27, 11, (8,), -1.0, 10.0), v_bar=1.0)]
     relay.save_graph(task, graph, tmp_path, seed=0, mode="manual")
     humanoid_lock.alone(tmp_path, seed=0, n=3, name="humanoid")
     lines = capsys.readouterr().out.splitlines()
-    assert [line.split(":")[0].strip() for line in lines] == ["graph", "node 0 alone", "node 1 alone"]
-    assert all("fall sideways" in line and "success" in line for line in lines)
+    assert [line.split(":")[0].strip() for line in lines[:3]] == ["graph", "node 0 alone", "node 1 alone"]
+    assert all("fall sideways" in line and "success" in line for line in lines[:3])
     assert "control switched" in lines[0] and "times per episode" in lines[0]
+    assert len(lines) == 4 and lines[3].startswith("node 0 in its own env {'plane': True}: ")  # its zone on its gait
+    assert "of its steps in its zone" in lines[3] and "after a hand-over" in lines[3]
 
 
 def test_the_half_sigma_node_probe_changes_only_sigma_node():

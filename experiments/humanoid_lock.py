@@ -1,7 +1,8 @@
 """Humanoid walks (Appendix B.5) in MANUAL mode with a joint constraint that the free robot
 can return to: the planar-humanoid probes that relay.humanoid_task's lateral lean
 (envs.LateralHumanoid) replaced, and a report of any run folder of theirs or of
-relay.humanoid_task's (--task humanoid): the graph, each node alone, who is in control:
+relay.humanoid_task's (--task humanoid): the graph, each node alone, who is in control, and
+whether node 0's zone holds its own gait:
 
     python relay.py experiments/humanoid_lock.py --out runs/NAME --seed N      # train (the relay.py CLI)
     python experiments/humanoid_lock.py runs/NAME [--seed N]                    # the graph, node 0, node 1 alone
@@ -111,6 +112,28 @@ def alone(folder: Path, seed: int = 0, n: int = 100, name: str = "task") -> None
                     if lean else "")
         print(f"{name:>12}: success {100 * ro.success.mean():3.0f}%, mean return {ro.returns.mean():7.1f}, "
               f"mean time up {m['mean_time_up']:.2f} s, mean distance {m['mean_distance']:.2f} m" + sideways + control)
+    zones(t, graph, ev, seed)
+
+
+def zones(t: relay.Task, graph: list, ev: relay.Rollouts, seed: int) -> None:
+    """Node 0's zone against its own gait: node 0 alone in its own env (a MANUAL subtask's) from rho_0 (10 rollouts,
+    past their first 50 steps), V_0 inside its zone how often; and in the graph's rollouts `ev`, how many steps node 0
+    keeps control after each hand-over to it, and why it leaves: V_0 <= V-bar_0, or the trust region or T_0 alone."""
+    n0 = dataclasses.replace(graph[0], parent=None)
+    own = relay.execute(t, [n0], t.sample_states(n0.mu, n0.sigma, 10, np.random.default_rng(seed)), seed,
+                        env_kwargs=n0.env_kwargs)
+    zone, v = relay.in_zone(t, n0, np.concatenate([o[50:] for o in own.obs]))
+    held, by_v = [], []
+    for o, a in zip(ev.obs, ev.active):
+        for s in np.flatnonzero((a[:-1] != 0) & (a[1:] == 0)) + 1:  # control enters node 0 at step s
+            left = np.flatnonzero(a[s:] != 0)
+            held.append(int(left[0]) if len(left) else len(a) - s)
+            if len(left):
+                by_v.append(relay.value(n0, o[s + left[0]:s + left[0] + 1])[0] <= n0.v_bar)
+    print(f"node 0 in its own env {n0.env_kwargs}: {100 * zone.mean():.0f}% of its steps in its zone (V_0 a median "
+          f"{np.median(v) / n0.v_bar:.2f} of V-bar_0 {n0.v_bar:.1f})" + (
+              f"; in the graph it keeps control a median {np.median(held):.1f} steps after a hand-over ({len(held)}), "
+              f"and leaves by V_0 <= V-bar_0 in {100 * np.mean(by_v):.0f}%, else by the trust region or T_0" if held else ""))
 
 
 def main(argv=None) -> int:
