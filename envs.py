@@ -919,11 +919,11 @@ class LateralHumanoid(PlanarHumanoid):
         """The planar picture plus the lean seen from the front (bottom right): a pole at phi, red past phi_max,
         its feet marked with the plane's limits +-phi_max."""
         W, H = surf.get_size()
-        base, length = (W - 40, H - 45), 60
-        for end, colour in ((self.phi_max, (200, 200, 200)), (-self.phi_max, (200, 200, 200)), (self.phi, None)):
+        base, length, grey = (W - 40, H - 45), 60, (200, 200, 200)
+        pole = (200, 40, 40) if abs(self.phi) >= self.phi_max else (70, 110, 200)
+        for end, colour, width in ((self.phi_max, grey, 2), (-self.phi_max, grey, 2), (self.phi, pole, 6)):
             tip = (base[0] + length * math.sin(end), base[1] - length * math.cos(end))
-            fallen = abs(self.phi) >= self.phi_max
-            pygame.draw.line(surf, colour or ((200, 40, 40) if fallen else (70, 110, 200)), base, tip, 2 if colour else 6)
+            pygame.draw.line(surf, colour, base, tip, width)
         return super()._present(pygame, surf)
 
 
