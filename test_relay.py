@@ -983,6 +983,52 @@ def test_the_half_sigma_node_probe_changes_only_sigma_node():
                 assert repr(getattr(probe, f.name)) == repr(getattr(task, f.name)), (name, f.name)
 
 
+def walking_root_labels():
+    """Alg. 3's labels as on a walking root: failures low, survivors above, and "R > R-bar" marks a random
+    half of the survivors good (their returns differ by speed, which V hardly sees): a minority of 29 %."""
+    rng = np.random.default_rng(0)
+    return np.r_[rng.uniform(0, 800, 40), rng.uniform(900, 1300, 60)], np.r_[np.zeros(40, bool), rng.random(60) < 0.5]
+
+
+def test_the_balanced_split_probe_swaps_only_alg3s_split(monkeypatch):
+    monkeypatch.setattr(relay, "best_split", relay.best_split)  # put back after the test: the probe replaces it
+    plain = relay.best_split
+    for name, built_in in (("cartpole", "cartpole"), ("walker", "walker"), ("walker_push", "walker-push"),
+                           ("hopper", "hopper"), ("humanoid", "humanoid")):
+        probe, task = relay.get_task(f"{HERE / 'experiments' / 'balanced_split.py'}:{name}"), relay.TASKS[built_in]()
+        for f in dataclasses.fields(task):  # the task itself unchanged
+            if not callable(getattr(task, f.name)):
+                assert repr(getattr(probe, f.name)) == repr(getattr(task, f.name)), (name, f.name)
+    assert relay.get_task(f"{HERE / 'experiments' / 'balanced_split.py'}:pendulum").name == "pendulum"
+    assert relay.best_split is not plain
+    v, good = walking_root_labels()
+    assert (v > plain(v, good)).sum() <= 5  # plain accuracy: "bad" for all but the top few starts
+    assert 800 < relay.best_split(v, good) < 900  # balanced: the failures split from the survivors
+
+
+def test_alg3_split_finds_the_splits_of_relay_and_of_the_probe(monkeypatch):
+    import alg3_split
+    rng = np.random.default_rng(1)
+    cases = [walking_root_labels()] + [(np.round(rng.normal(size=30), 1), rng.random(30) < p) for p in (0.2, 0.5, 0.8)]
+    for v, good in cases:  # the same zone as relay.best_split's (plain accuracy)
+        assert np.array_equal(v > alg3_split.split(v, good, False), v > relay.best_split(v, good))
+    monkeypatch.setattr(relay, "best_split", relay.best_split)
+    relay.get_task(f"{HERE / 'experiments' / 'balanced_split.py'}:walker")  # relay.best_split is now the probe's
+    for v, good in cases:
+        assert np.array_equal(v > alg3_split.split(v, good, True), v > relay.best_split(v, good))
+
+
+def test_alg3_split_reports_a_saved_node_with_its_own_threshold(kept_child):
+    import alg3_split
+    _, graph, _, _, _ = kept_child
+    rows = alg3_split.report(graph)
+    assert [r["node"] for r in rows] == [0, 1]
+    for r, node in zip(rows, graph):
+        v = relay.value(node, node.alg3["start_obs"])
+        assert r["plain"]["zone"] == int((v > node.v_bar).sum())  # the saved V-bar is plain accuracy's
+        assert r["good"] == pytest.approx(np.mean(node.alg3["good"]))
+
+
 def test_the_humanoid_lock_task_narrows_node_0s_hinges_only():
     task = relay.get_task(str(HERE / "experiments" / "humanoid_lock.py"))
     (lock, none) = (st.env_kwargs for st in task.subtasks)
