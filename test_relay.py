@@ -1006,16 +1006,20 @@ def test_the_balanced_split_probe_swaps_only_alg3s_split(monkeypatch):
     assert 800 < relay.best_split(v, good) < 900  # balanced: the failures split from the survivors
 
 
-def test_alg3_split_finds_the_splits_of_relay_and_of_the_probe(monkeypatch):
+def test_alg3_split_balanced_split_is_the_best_balanced_accuracy_and_the_probes(monkeypatch):
     import alg3_split
+    def balanced_accuracy(pred, good):
+        return (np.mean(pred[good]) if good.any() else 1.0) + (np.mean(~pred[~good]) if (~good).any() else 1.0)
     rng = np.random.default_rng(1)
     cases = [walking_root_labels()] + [(np.round(rng.normal(size=30), 1), rng.random(30) < p) for p in (0.2, 0.5, 0.8)]
-    for v, good in cases:  # the same zone as relay.best_split's (plain accuracy)
-        assert np.array_equal(v > alg3_split.split(v, good, False), v > relay.best_split(v, good))
+    for v, good in cases:  # the best of every split (brute force), and the highest such V-bar
+        v_bar, (_, cands) = alg3_split.balanced_split(v, good), brute_force_split(v, good)
+        scores = np.array([balanced_accuracy(v > c, good) for c in cands])
+        assert balanced_accuracy(v > v_bar, good) == pytest.approx(scores.max())
+        assert np.array_equal(v > v_bar, v > cands[np.flatnonzero(np.isclose(scores, scores.max()))[-1]])
     monkeypatch.setattr(relay, "best_split", relay.best_split)
     relay.get_task(f"{HERE / 'experiments' / 'balanced_split.py'}:walker")  # relay.best_split is now the probe's
-    for v, good in cases:
-        assert np.array_equal(v > alg3_split.split(v, good, True), v > relay.best_split(v, good))
+    assert relay.best_split is alg3_split.balanced_split and alg3_split.PLAIN is relay.best_split.plain
 
 
 def test_alg3_split_reports_a_saved_node_with_its_own_threshold(kept_child):

@@ -21,17 +21,15 @@ import run_folder  # noqa: E402  (the arguments and loading shared with the othe
 from relay import RelayError  # noqa: E402
 
 
-def split(v: np.ndarray, good: np.ndarray, balanced: bool) -> float:
-    """The highest V-bar of best (balanced) accuracy of "V > V-bar" for `good`, by trying every midpoint."""
-    u = np.unique(v)
-    cands = np.concatenate([[u[0] - 1.0], (u[1:] + u[:-1]) / 2, [u[-1]]])
-    def score(c):
-        pred = v > c
-        if not balanced:
-            return np.mean(pred == good)
-        return (np.mean(pred[good]) if good.any() else 1.0) + (np.mean(~pred[~good]) if (~good).any() else 1.0)
-    scores = np.array([score(c) for c in cands])
-    return float(cands[np.flatnonzero(np.isclose(scores, scores.max(), rtol=0, atol=1e-12))[-1]])
+PLAIN = getattr(relay.best_split, "plain", relay.best_split)  # relay's own split, also where the probe replaced it
+
+
+def balanced_split(v: np.ndarray, good: np.ndarray) -> float:
+    """Alg. 3's split by balanced accuracy: relay's plain-accuracy split with each good start counted n_bad times
+    and each bad one n_good times, so that both classes weigh the same (the same ties, exactly, in integers)."""
+    good = np.asarray(good, bool)
+    n = np.where(good, max(int((~good).sum()), 1), max(int(good.sum()), 1))
+    return PLAIN(np.repeat(v, n), np.repeat(good, n))
 
 
 def report(graph: list) -> list[dict]:
@@ -42,7 +40,7 @@ def report(graph: list) -> list[dict]:
         v, good = relay.value(node, node.alg3["start_obs"]), np.asarray(node.alg3["good"], bool)
         row = {"node": k, "starts": len(v), "good": float(good.mean()), "v_bar_saved": node.v_bar}
         for name in ("plain", "balanced"):
-            v_bar = split(v, good, name == "balanced")
+            v_bar = (balanced_split if name == "balanced" else PLAIN)(v, good)
             zone = v > v_bar
             row[name] = {"v_bar": v_bar, "zone": int(zone.sum()), "good_in_zone": float(good[zone].mean()) if
                          zone.any() else None, "good_caught": float(zone[good].mean()) if good.any() else None}

@@ -12,26 +12,13 @@ trains bit for bit as with the built-in task; only its V-bar, zone and what foll
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # `import relay` from any working directory
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import relay  # noqa: E402
+from alg3_split import PLAIN, balanced_split  # noqa: E402
 
-
-def balanced_best_split(v: np.ndarray, good: np.ndarray) -> float:
-    """relay.best_split with balanced accuracy: the highest V-bar of best TPR + TNR, exactly (in integers)."""
-    order = np.argsort(v, kind="stable")
-    v, y = np.asarray(v, float)[order], np.asarray(good, bool)[order]
-    M, n_bad, n_good = len(v), max(int((~y).sum()), 1), max(int(y.sum()), 1)
-    # split j: [0, j) bad, [j, M) good; balanced accuracy x n_bad n_good
-    correct = np.concatenate([[0], np.cumsum(~y)]) * n_good + (y.sum() - np.concatenate([[0], np.cumsum(y)])) * n_bad
-    valid = np.ones(M + 1, bool)
-    valid[1:M] = v[1:] > v[:-1]  # equal neighbours cannot be separated
-    j = int(np.flatnonzero(valid & (correct == correct[valid].max()))[-1])
-    return float(np.nextafter(v[0], -np.inf) if j == 0 else v[-1] if j == M else (v[j - 1] + v[j]) / 2)
-
-
-relay.best_split = balanced_best_split
+balanced_split.plain = PLAIN  # relay's own, for alg3_split.py to find again in a run of this probe
+relay.best_split = balanced_split
 
 
 def cartpole() -> relay.Task:
@@ -55,6 +42,5 @@ def humanoid() -> relay.Task:
 
 
 def pendulum() -> relay.Task:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
     import pendulum_task  # the README's Pendulum-v1 Task
     return pendulum_task.task
