@@ -272,9 +272,11 @@ def relay_hook(task: Task, graph: list[Node], k: int):
 
 def require_positive_bonus(parent: Node) -> None:
     """Ours: Eq. 4's bonus alpha * V_parent must be a reward; a parent of mean return R-bar <= 0 (Alg. 3) is refused."""
-    if not parent.alg3["R_bar"] > 0:
+    if parent.alg3 is None:
+        raise RelayError("a node saved without Alg. 3's labelled starts cannot be a parent here; train it again")
+    if not (R_bar := parent.alg3["R_bar"]) > 0:
         raise RelayError(f"Eq. 4's relay bonus alpha * V needs returns above 0, but R-bar of the parent node is "
-                         f"{parent.alg3['R_bar']:.3g}: shift the task's rewards up by a constant so that every step's "
+                         f"{R_bar:.3g}: shift the task's rewards up by a constant so that every step's "
                          "reward is >= 0 (e.g. gymnasium.wrappers.TransformReward) and train again")
 
 # ---- PolicySearch (Alg. 1 lines 5, 14), the additional value regression, ComputeThreshold (6, 15) ---
@@ -298,7 +300,7 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
                agent: Agent | None = None, on_update: Callable[[int], None] | None = None) -> Node:
     """PolicySearch (Alg. 1 lines 5/14), the extra value regression, ComputeThreshold (6/15): a new node
     from N(mu, sigma^2) in task.make_env(**env_kwargs), appended to `graph`. `agent`: go on with it (CL)."""
-    t0, k, env_kwargs = time.perf_counter(), len(graph), dict(env_kwargs or {})
+    t0, k, env_kwargs, label = time.perf_counter(), len(graph), dict(env_kwargs or {}), label or f"node {len(graph)}"
     if parent is not None:
         require_positive_bonus(graph[parent])
     torch.manual_seed(seed)
@@ -307,12 +309,10 @@ def train_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray,
                            task.ppo.init_log_std, task.ppo.obs_clip)
     env.close()
     graph.append(node := Node(np.asarray(mu, float), np.asarray(sigma, float), parent, agent, env_kwargs=env_kwargs))
-    label = label or f"node {k}"
     train_policy(task, graph, seed, budget or (task.schedule.node_steps if parent is not None else
                                                task.schedule.root_steps), label, log, on_update)
     before, after = fit_value(agent, *regression_data(task, graph, k, seed + 3), seed=seed)  # the extra regression
-    th = compute_threshold(task, graph, k, seed + 4)
-    set_threshold(task, node, th)
+    set_threshold(task, node, th := compute_threshold(task, graph, k, seed + 4))
     node.seconds = time.perf_counter() - t0
     log(f"[{label}] done: {node.samples:,d} samples, {node.seconds:.0f} s; value regression mse {before:.3g} -> "
         f"{after:.3g}; Alg. 3: R-bar {th['R_bar']:.1f}, {th['good'].mean() * 100:.0f}% good, V-bar {node.v_bar:.1f}")

@@ -700,6 +700,13 @@ def test_a_task_whose_returns_are_below_zero_is_refused_before_its_child_trains(
     assert len(relay.load_graph(raw, tmp_path)) == 1  # the root is kept; no child trained on a penalty
 
 
+def test_a_parent_saved_without_alg3s_labels_is_refused_in_one_line():
+    task = small_task()
+    parent = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), v_bar=1.0)  # alg3=None
+    with pytest.raises(relay.RelayError, match="saved without Alg. 3's labelled starts cannot be a parent"):
+        relay.train_node(task, [parent], task.mu_rho, task.sigma_node, 0, seed=0, log=lambda *_: None)
+
+
 def test_a_task_for_a_gymnasium_env_we_did_not_write(tmp_path):
     task = pendulum_task(success_target=2.0)  # never reached: both nodes train, both handed out
     graph = relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda *_: None)
