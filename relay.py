@@ -182,8 +182,6 @@ def compute_threshold(task: Task, graph: list[Node], k: int, seed: int) -> dict:
 
 def set_threshold(task: Task, node: Node, th: dict) -> None:
     """Alg. 3 line 14 for V_k as it is now, on compute_threshold's labels `th`; also the zone and w."""
-    if th is None:
-        raise RelayError("a node saved without Alg. 3's labelled starts cannot be a parent here; train it again")
     v = value(node, th["start_obs"])
     node.v_bar = best_split(v, th["good"])
     node.zone = th["starts"][v > node.v_bar]
