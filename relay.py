@@ -159,14 +159,12 @@ def obs_z(node: Node, obs, xp=np):
 
 # ---- Alg. 3 ComputeThreshold, with the classifier an exhaustive 1-D split (a decision stump) ---
 def best_split(v: np.ndarray, good: np.ndarray) -> float:
-    """V-bar of best balanced accuracy (ours: both classes weigh the same; good starts are often a minority) of
-    "V > V-bar" for `good`, over every split; ties to the highest (conservative)."""
+    """V-bar of best accuracy of "V > V-bar" for `good`, over every split; ties to the highest (conservative)."""
     order = np.argsort(v, kind="stable")
     v, y = np.asarray(v, float)[order], np.asarray(good, bool)[order]
-    M, G = len(v), int(y.sum())
-    # split j: samples [0, j) predicted bad, [j, M) predicted good; each good one counts n_bad, each bad one n_good
-    good_right, bad_left = G - np.concatenate([[0], np.cumsum(y)]), np.concatenate([[0], np.cumsum(~y)])
-    correct = max(M - G, 1) * good_right + max(G, 1) * bad_left  # (M + 1,) integers
+    M = len(v)
+    # split j: samples [0, j) predicted bad, [j, M) predicted good
+    correct = np.concatenate([[0], np.cumsum(~y)]) + y.sum() - np.concatenate([[0], np.cumsum(y)])  # (M + 1,)
     valid = np.r_[True, v[1:] > v[:-1], True]  # equal neighbours cannot be separated
     j = int(np.flatnonzero(valid & (correct == correct[valid].max()))[-1])
     return float(np.nextafter(v[0], -np.inf) if j == 0 else v[-1] if j == M else (v[j - 1] + v[j]) / 2)
@@ -451,18 +449,14 @@ class Training:
                  f"{ev.returns.mean():.1f})")
         return self.graph[chain[-1]].check
 
-    def next_rho(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Alg. 1 line 12 (Alg. 2 line 14): rho_{k+1} = N(Eq. 3's answer over V_k, sigma_node^2). Ours: rho itself once
-        mu_rho is in node k's zone (no step towards mu_rho is left; Eq. 3's V term would only step away from it)."""
+    def next_rho(self, k: int) -> np.ndarray:
+        """Alg. 1 line 12 (Alg. 2 line 14): mu of rho_{k+1} from Eq. 3, over node k's V."""
         node, task = self.graph[k], self.task
-        if in_zone(task, node, task.obs_of_state(task.mu_rho[None], np))[0][0]:
-            self.log(f"mu_rho is in node {k}'s zone, so rho_{len(self.graph)} = rho")
-            return task.mu_rho, task.sigma_rho
         mu, info = solve_eq3(task, node)
         self.log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{len(self.graph)} = {np.round(mu, 3).tolist()}  V_{k} = "
                  f"{info['v']:.1f} (V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}"
                  + f" (re-solved inside the trust region, trust_z {task.trust_z:g})" * info["trust_resolved"])
-        return mu, task.sigma_node
+        return mu
 
 def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = False, max_nodes: int | None = None,
                          log=print, mode: str | None = None, curve=None, chains: int | None = None,
@@ -504,9 +498,9 @@ def alg1(run: Training, max_nodes: int) -> list[Node]:
         k = len(graph) - 1
         if run.check(list(range(len(graph))), "graph") >= task.schedule.success_target or k + 1 >= max_nodes:
             break  # "while pi_k does not succeed from rho"
-        mu, sigma = run.next_rho(k)  # line 12: rho_{k+1}
+        mu = run.next_rho(k)  # line 12: rho_{k+1} = N(Eq. 3's answer, sigma_node^2)
         # lines 11, 13-17: T_{k+1}, PolicySearch on Eq. 4, ComputeThreshold, add N_{k+1} and its edge to N_k
-        train_node(task, graph, mu, sigma, k, node_seed(run.seed, len(graph)), log, on_update=run.watch())
+        train_node(task, graph, mu, task.sigma_node, k, node_seed(run.seed, len(graph)), log, on_update=run.watch())
         run.finished(0)
     return graph
 
@@ -554,14 +548,14 @@ def learn_multi_relay_networks(run: Training, chains: int, max_nodes: int) -> li
             k = chain[-1]
             if run.check(chain, f"chain {i}") >= task.schedule.success_target or len(chain) >= max_nodes:
                 break  # line 12
-            mu, sigma = run.next_rho(k)  # line 14
-            near = nearest_node(task, graph, mu, sigma, i)  # line 16
+            mu = run.next_rho(k)  # line 14
+            near = nearest_node(task, graph, mu, task.sigma_node, i)  # line 16
             if near is not None:
                 log(f"Alg. 2: nearest earlier-chain node {near[0]}, D_KL(rho_{near[0]} || rho_{len(graph)}) = "
                     f"{near[1]:.3f} (epsilon {eps:g}" + ("" if run.merge else ", merging off") + ")")
             j = near[0] if run.merge and near is not None and near[1] < eps else None
             # lines 17-20: from N~'s rho, relaying to N_k (a second edge of N~); else lines 13, 15, 22-25 as Alg. 1's
-            train_node(task, graph, mu if j is None else graph[j].mu, sigma if j is None else graph[j].sigma,
+            train_node(task, graph, mu if j is None else graph[j].mu, task.sigma_node if j is None else graph[j].sigma,
                        k, node_seed(run.seed, len(graph)), log, on_update=run.watch(),
                        label=f"chain {i} node {len(graph)}" if j is None else f"chain {i} merge edge {j}->{k}")
             if j is not None:

@@ -170,39 +170,19 @@ def test_same_seed_same_rollouts():
 
 # ------------------------------------------------------------------ Alg. 3 ComputeThreshold
 def brute_force_split(v, good):
-    """Every split "V > c" of v, and its balanced accuracy (the mean of the hit rates of the good and the bad)."""
     cands = np.concatenate([[v.min() - 1], (np.sort(v)[1:] + np.sort(v)[:-1]) / 2, [v.max()]])
-    rate = lambda hit: float(np.mean(hit)) if len(hit) else 1.0  # noqa: E731
-    return np.array([rate(v[good] > c) + rate(v[~good] <= c) for c in cands]) / 2, cands
-
-
-def highest_best(scores, cands, v):
-    """The good side "V > c" of the highest split c of best score."""
-    return v > cands[np.flatnonzero(np.isclose(scores, scores.max()))[-1]]
+    acc = np.array([np.mean((v > c) == good) for c in cands])
+    return acc.max(), cands
 
 
 @pytest.mark.parametrize("seed", range(20))
-def test_threshold_is_the_split_of_best_balanced_accuracy_by_brute_force(seed):
+def test_threshold_equals_brute_force_best_split(seed):
     rng = np.random.default_rng(seed)
     v = np.round(rng.normal(size=30), 1)  # rounding makes ties in V
-    good = rng.random(30) < 1 / (1 + np.exp(-3 * v + rng.normal()))
-    assert np.array_equal(v > relay.best_split(v, good), highest_best(*brute_force_split(v, good), v))
-
-
-def walking_root_labels():
-    """Alg. 3's labels as on a walking root: failures low, survivors above, and "R > R-bar" marks a random
-    half of the survivors good (their returns differ by speed, which V hardly sees): a minority of 29 %."""
-    rng = np.random.default_rng(0)
-    return np.r_[rng.uniform(0, 800, 40), rng.uniform(900, 1300, 60)], np.r_[np.zeros(40, bool), rng.random(60) < 0.5]
-
-
-def test_a_minority_of_good_starts_still_gets_a_zone():
-    """Plain accuracy would say "bad" to all but the top few starts; balanced accuracy splits the failures off."""
-    v, good = walking_root_labels()
-    _, cands = brute_force_split(v, good)
-    accuracy = np.array([np.mean((v > c) == good) for c in cands])
-    assert highest_best(accuracy, cands, v).sum() <= 5
-    assert 800 < relay.best_split(v, good) < 900
+    good = rng.random(30) < 1 / (1 + np.exp(-3 * v))
+    v_bar = relay.best_split(v, good)
+    best, _ = brute_force_split(v, good)
+    assert np.mean((v > v_bar) == good) == pytest.approx(best)
 
 
 def test_threshold_separates_good_from_bad_states():
@@ -214,7 +194,7 @@ def test_threshold_separates_good_from_bad_states():
 
 
 def test_threshold_ties_go_to_the_conservative_split():
-    # [1 bad, 2 good, 3 bad, 4 good]: splits at 1.5 and 3.5 both get 3/4 right (classes of equal size)
+    # [1 bad, 2 good, 3 bad, 4 good]: splits at 1.5 and 3.5 both get 3/4 right
     assert relay.best_split(np.array([1.0, 2.0, 3.0, 4.0]), np.array([0, 1, 0, 1], bool)) == 3.5
 
 
@@ -231,7 +211,8 @@ def test_compute_threshold_falls_back_to_the_mean_of_all_returns_when_every_roll
     R_bar = ro.discounted.mean()  # our fallback when no rollout survives; else the mean over survivors
     assert info["R_bar"] == pytest.approx(R_bar)
     np.testing.assert_array_equal(info["good"], ro.discounted > R_bar)
-    assert np.array_equal(v > v_bar, highest_best(*brute_force_split(v, info["good"]), v))
+    best, _ = brute_force_split(v, info["good"])
+    assert np.mean((v > v_bar) == info["good"]) == pytest.approx(best)
 
 
 def test_alg3_draws_starts_from_1_5_sigma_and_r_bar_is_the_mean_return_of_the_unfailed_rollouts():
@@ -327,25 +308,6 @@ def test_appendix_d_w_balances_the_two_terms():
     v_good, mu_k, mu_rho = np.array([100.0, 300.0]), np.zeros(2), np.array([3.0, 4.0])
     w = relay.appendix_d_w(v_good, mu_k, mu_rho)
     assert w * 25.0 == pytest.approx(200.0)
-
-
-def test_rho_itself_is_the_next_start_distribution_once_mu_rho_is_in_the_last_zone(tmp_path):
-    task, lines = small_task(), []
-    graph = [relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), 0.5),
-             relay.Node(task.mu_rho, task.sigma_node, 0, value_agent(5, 1, feature=1), -80.0, w=1.0)]
-    graph[1].zone = task.sample_states(task.mu_rho, task.sigma_node, 3, np.random.default_rng(0))
-    run = relay.Training(task, tmp_path, 0, lines.append, "auto", None, None, graph)
-    mu, sigma = run.next_rho(1)  # V_1 rises with cos(theta): at hanging -43 > V-bar_1, in node 1's zone
-    assert np.array_equal(mu, task.mu_rho) and np.array_equal(sigma, task.sigma_rho)
-    assert lines == ["mu_rho is in node 1's zone, so rho_2 = rho"]
-    graph[1].v_bar = 0.0  # now hanging is not: Eq. 3, and rho_2's std is sigma_node
-    mu, sigma = run.next_rho(1)
-    assert np.array_equal(sigma, task.sigma_node) and lines[-1].startswith("Eq. 3")
-    for k in (0, 1):  # Alg. 1 then trains node 2 from rho itself
-        relay.set_threshold(task, graph[k], relay.compute_threshold(task, graph, k, seed=k))
-    graph[1].v_bar = -80.0
-    relay.alg1(relay.Training(task, tmp_path, 0, lines.append, "auto", None, None, graph), max_nodes=3)
-    assert len(graph) == 3 and np.array_equal(graph[2].mu, task.mu_rho) and np.array_equal(graph[2].sigma, task.sigma_rho)
 
 
 # ------------------------------------------------------------------ Eq. 4 relay objective
@@ -1028,19 +990,43 @@ def test_the_half_sigma_node_probe_changes_only_sigma_node():
                 assert repr(getattr(probe, f.name)) == repr(getattr(task, f.name)), (name, f.name)
 
 
-def test_alg3_split_plain_and_tree_splits_are_the_best_by_brute_force():
+def walking_root_labels():
+    """Alg. 3's labels as on a walking root: failures low, survivors above, and "R > R-bar" marks a random
+    half of the survivors good (their returns differ by speed, which V hardly sees): a minority of 29 %."""
+    rng = np.random.default_rng(0)
+    return np.r_[rng.uniform(0, 800, 40), rng.uniform(900, 1300, 60)], np.r_[np.zeros(40, bool), rng.random(60) < 0.5]
+
+
+def test_the_balanced_split_probe_swaps_only_alg3s_split(monkeypatch):
+    monkeypatch.setattr(relay, "best_split", relay.best_split)  # put back after the test: the probe replaces it
+    plain = relay.best_split
+    for name, built_in in (("cartpole", "cartpole"), ("walker", "walker"), ("walker_push", "walker-push"),
+                           ("hopper", "hopper"), ("humanoid", "humanoid")):
+        probe, task = relay.get_task(f"{HERE / 'experiments' / 'balanced_split.py'}:{name}"), relay.TASKS[built_in]()
+        for f in dataclasses.fields(task):  # the task itself unchanged
+            if not callable(getattr(task, f.name)):
+                assert repr(getattr(probe, f.name)) == repr(getattr(task, f.name)), (name, f.name)
+    assert relay.get_task(f"{HERE / 'experiments' / 'balanced_split.py'}:pendulum").name == "pendulum"
+    assert relay.best_split is not plain
+    v, good = walking_root_labels()
+    assert (v > plain(v, good)).sum() <= 5  # plain accuracy: "bad" for all but the top few starts
+    assert 800 < relay.best_split(v, good) < 900  # balanced: the failures split from the survivors
+
+
+def test_alg3_split_balanced_split_is_the_best_balanced_accuracy_and_the_probes(monkeypatch):
     import alg3_split
+    def balanced_accuracy(pred, good):
+        return (np.mean(pred[good]) if good.any() else 1.0) + (np.mean(~pred[~good]) if (~good).any() else 1.0)
     rng = np.random.default_rng(1)
     cases = [walking_root_labels()] + [(np.round(rng.normal(size=30), 1), rng.random(30) < p) for p in (0.2, 0.5, 0.8)]
     for v, good in cases:  # the best of every split (brute force), and the highest such V-bar
-        _, cands = brute_force_split(v, good)
-        accuracy = np.array([np.mean((v > c) == good) for c in cands])
-        assert np.array_equal(v > alg3_split.accuracy_split(v, good), highest_best(accuracy, cands, v))
-        gini = lambda y: len(y) * np.mean(y) * (1 - np.mean(y)) if len(y) else 0.0  # noqa: E731
-        inner = (cands > v.min()) & (cands < v.max())  # a split with starts on both sides
-        impurity = np.array([gini(good[v > c]) + gini(good[v <= c]) if i else np.inf for c, i in zip(cands, inner)])
-        assert np.array_equal(v > alg3_split.tree_split(v, good), highest_best(-impurity, cands, v))
-    assert (np.arange(3.0) > alg3_split.tree_split(np.arange(3.0), np.ones(3, bool))).all()  # one class: one leaf
+        v_bar, (_, cands) = alg3_split.balanced_split(v, good), brute_force_split(v, good)
+        scores = np.array([balanced_accuracy(v > c, good) for c in cands])
+        assert balanced_accuracy(v > v_bar, good) == pytest.approx(scores.max())
+        assert np.array_equal(v > v_bar, v > cands[np.flatnonzero(np.isclose(scores, scores.max()))[-1]])
+    monkeypatch.setattr(relay, "best_split", relay.best_split)
+    relay.get_task(f"{HERE / 'experiments' / 'balanced_split.py'}:walker")  # relay.best_split is now the probe's
+    assert relay.best_split is alg3_split.balanced_split and alg3_split.PLAIN is relay.best_split.plain
 
 
 def test_alg3_split_reports_a_saved_node_with_its_own_threshold(kept_child):
@@ -1050,7 +1036,7 @@ def test_alg3_split_reports_a_saved_node_with_its_own_threshold(kept_child):
     assert [r["node"] for r in rows] == [0, 1]
     for r, node in zip(rows, graph):
         v = relay.value(node, node.alg3["start_obs"])
-        assert r["relay"]["zone"] == int((v > node.v_bar).sum())  # the saved V-bar is relay's
+        assert r["plain"]["zone"] == int((v > node.v_bar).sum())  # the saved V-bar is plain accuracy's
         assert r["good"] == pytest.approx(np.mean(node.alg3["good"]))
 
 
