@@ -714,6 +714,21 @@ def test_failures_cli_runs_the_graph_with_a_threshold_set_by_v_bar_and_rejects_a
         assert f"got '{bad}'" in capsys.readouterr().err
 
 
+def test_failures_start_node_starts_every_rollout_there_and_rejects_a_node_not_in_the_graph(tmp_path, capsys):
+    task = small_task(limit=30)
+    graph = two_node_graph(task, v_bar=1e9)  # no state is in node 0's zone: node 1 keeps control
+    for k in (0, 1):
+        r = failures.failure_report(task, graph, seed=3, n=4, start_node=k)
+        assert r["first_in_control"] == [4 * (k == 0), 4 * (k == 1)] and r["start_node"] == k
+    assert failures.failure_report(task, graph, seed=3, n=4)["first_in_control"] == \
+        np.bincount([int(a[0]) for a in relay.evaluate(task, graph, 3, 4).active], minlength=2).tolist()
+    relay.save_graph(relay.cartpole_task(), two_node_graph(relay.cartpole_task(), v_bar=50.0), tmp_path, seed=0)
+    assert failures.main(["cartpole", str(tmp_path), "--episodes", "2", "--start-node", "1"]) == 0
+    assert "after the first hand-overs: " in capsys.readouterr().out and not (tmp_path / "failures.json").exists()
+    assert failures.main(["cartpole", str(tmp_path), "--start-node", "2"]) == 2
+    assert capsys.readouterr().err.strip() == "failures.py: error: --start-node wants a node of the graph (0-1), got 2"
+
+
 def test_rollout_plot_is_written(tmp_path):
     pytest.importorskip("matplotlib")
     task = relay.cartpole_task()

@@ -1,6 +1,6 @@
 """Where a trained graph fails: its rollouts from rho, split by outcome, with the hand-overs.
 
-    python experiments/failures.py TASK DIR [--seed N] [--episodes N] [--v-bar K=V ...]
+    python experiments/failures.py TASK DIR [--seed N] [--episodes N] [--v-bar K=V ...] [--start-node K]
 
 For the graph saved in DIR (relay.py's run folder), the same fresh starts from the original rho
 as `relay.py --evaluate DIR` (seed N + 7). It prints which node was in control at each failed
@@ -10,7 +10,9 @@ successful episodes apart. A node whose failures start at the same V_k as its su
 from states its threshold V-bar_k cannot tell apart (Alg. 3's classifier), so a better threshold
 would not help there; a node whose failures start at lower V_k would be helped by a higher one.
 --v-bar K=V runs the same graph with node K's threshold set to V: what a stricter (or looser)
-hand-over to node K does with the same policies. Writes DIR/failures.json (without --v-bar).
+hand-over to node K does with the same policies. --start-node K starts every rollout at node K instead
+of the node of highest V (the paper's rule; hand-overs to parents as always): what each start node's
+chain does from rho. Writes DIR/failures.json (without --v-bar and --start-node).
 """
 import json
 import sys
@@ -33,12 +35,15 @@ def handed_to(ro: relay.Rollouts, i: int, k: int):
     return int(t[0]), int(out[0]) if len(out) else len(ro.active[i]) - 1 - int(t[0])
 
 
-def failure_report(task: relay.Task, graph: list, seed: int, n: int) -> dict:
-    """The graph from rho (`n` starts, seed `seed`): failures by the node in control at the end, and per node
-    the quartiles of V_k where it took control and the median steps it kept it, failed and successful apart."""
-    ro = relay.evaluate(task, graph, seed, n)
+def failure_report(task: relay.Task, graph: list, seed: int, n: int, start_node: int | None = None) -> dict:
+    """The graph from rho (`n` starts, seed `seed`; as relay.evaluate, or all at `start_node`): the node in control
+    after the first hand-overs, failures by the node in control at the end, and per node the quartiles of V_k
+    where it took control and the median steps it kept it, failed and successful apart."""
+    starts = task.sample_states(task.mu_rho, task.sigma_rho, n or task.schedule.eval_episodes, np.random.default_rng(seed))
+    ro = relay.execute(task, graph, starts, seed, start_node=start_node)
     ok = ro.success
-    report = {"episodes": len(ok), "success_rate": float(ok.mean()),
+    report = {"episodes": len(ok), "success_rate": float(ok.mean()), "start_node": start_node,
+              "first_in_control": np.bincount([int(a[0]) for a in ro.active], minlength=len(graph)).tolist(),
               "failed_under": np.bincount([int(ro.active[i][-1]) for i in np.flatnonzero(~ok)],
                                           minlength=len(graph)).tolist(), "nodes": []}
     for k, node in enumerate(graph):
@@ -55,6 +60,7 @@ def failure_report(task: relay.Task, graph: list, seed: int, n: int) -> dict:
 def main(argv=None) -> int:
     p = run_folder.parser("failures.py", "Where a run folder's graph fails from rho, and from what V.")
     p.add_argument("--v-bar", action="append", default=[], metavar="K=V", help="set node K's threshold to V")
+    p.add_argument("--start-node", type=int, metavar="K", help="start every rollout at node K (default: highest V)")
     args = p.parse_args(argv)
     try:
         task, graph = run_folder.open_run(args)
@@ -68,19 +74,22 @@ def main(argv=None) -> int:
                 raise RelayError(f"--v-bar wants K=V with K a node of the graph (0-{len(graph) - 1}) and V a finite "
                                  f"number, got {item!r}")
             graph[int(k)].v_bar = v
-        r = failure_report(task, graph, args.seed + 7, args.episodes)
+        if args.start_node is not None and not 0 <= args.start_node < len(graph):
+            raise RelayError(f"--start-node wants a node of the graph (0-{len(graph) - 1}), got {args.start_node}")
+        r = failure_report(task, graph, args.seed + 7, args.episodes, args.start_node)
     except RelayError as e:
         print(f"failures.py: error: {e}", file=sys.stderr)
         return 2
     print(f"success from rho {100 * r['success_rate']:.0f}% over {r['episodes']} rollouts; failed episodes ended "
-          "under " + ", ".join(f"node {k} {c}x" for k, c in enumerate(r["failed_under"]) if c))
+          "under " + ", ".join(f"node {k} {c}x" for k, c in enumerate(r["failed_under"]) if c) + "; in control "
+          "after the first hand-overs: " + ", ".join(f"node {k} {c}x" for k, c in enumerate(r["first_in_control"]) if c))
     for row in r["nodes"]:
         print(f"node {row['node']} (V-bar {row['v_bar']:.1f}) handed control: " + "; ".join(
             f"{name} {d['episodes']} episodes, V there " + ("-" if d["v_quartiles"] is None else "/".join(
                 f"{v:.6g}" for v in d["v_quartiles"])) + " (quartiles), kept control "
             f"{d['median_steps']} steps (median)" for name, d in (("failed", row["failed"]),
                                                                    ("succeeded", row["succeeded"]))))
-    if not args.v_bar:
+    if not args.v_bar and args.start_node is None:
         (args.dir / "failures.json").write_text(json.dumps(r, indent=1))
         print(f"{args.dir / 'failures.json'} written")
     return 0
