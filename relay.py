@@ -667,11 +667,12 @@ def execute(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_
     return _rollouts(task, graph, starts, seed, env_kwargs or {}, first, lambda obs, active: (
         _switch(task, graph, active, obs, rng, allowed), np.zeros(len(obs), bool), np.zeros(len(obs))), states=states)
 
-def evaluate(task: Task, graph: list[Node], seed: int, n: int | None = None, among: list[int] | None = None):
+def evaluate(task: Task, graph: list[Node], seed: int, n: int | None = None, among: list[int] | None = None,
+             start_node: int | None = None):
     """The graph (or the chain `among`) from the ORIGINAL rho on `n` seeded starts (default eval_episodes)."""
     starts = task.sample_states(task.mu_rho, task.sigma_rho, n or task.schedule.eval_episodes,
                                 np.random.default_rng(seed))
-    return execute(task, graph, starts, seed, among=among)
+    return execute(task, graph, starts, seed, start_node, among=among)
 
 def _choose_edge(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray, entered: np.ndarray,
                  rng: np.random.Generator, allowed: np.ndarray) -> np.ndarray:

@@ -39,8 +39,7 @@ def failure_report(task: relay.Task, graph: list, seed: int, n: int, start_node:
     """The graph from rho (`n` starts, seed `seed`; as relay.evaluate, or all at `start_node`): the node in control
     after the first hand-overs, failures by the node in control at the end, and per node the quartiles of V_k
     where it took control and the median steps it kept it, failed and successful apart."""
-    starts = task.sample_states(task.mu_rho, task.sigma_rho, n or task.schedule.eval_episodes, np.random.default_rng(seed))
-    ro = relay.execute(task, graph, starts, seed, start_node=start_node)
+    ro = relay.evaluate(task, graph, seed, n, start_node=start_node)
     ok = ro.success
     report = {"episodes": len(ok), "success_rate": float(ok.mean()), "start_node": start_node,
               "first_in_control": np.bincount([int(a[0]) for a in ro.active], minlength=len(graph)).tolist(),
