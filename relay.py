@@ -21,6 +21,7 @@ import importlib.util
 import json
 import math
 import shlex
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -461,8 +462,8 @@ class Training:
 def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = False, max_nodes: int | None = None,
                          log=print, mode: str | None = None, curve=None, chains: int | None = None,
                          merge: bool = True) -> list[Node]:
-    """Alg. 1 (mode "auto"), MANUAL, or with `chains` Alg. 2 (merge=False: Gamma'), checkpointing every
-    finished node in `out` (and resuming from there). `max_nodes`: per chain."""
+    """Alg. 1 (mode "auto"), MANUAL, or with `chains` Alg. 2 (merge=False: Gamma'), checkpointing every finished
+    node in `out` (and resuming from there). `max_nodes`: per chain."""
     mode = mode or task.mode
     if mode not in ("auto", "manual"):
         raise RelayError(f"mode must be 'auto' or 'manual', got {mode!r}")
@@ -489,20 +490,34 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
         torch.set_num_threads(threads)  # the caller's setting back
 
 def alg1(run: Training, max_nodes: int) -> list[Node]:
-    """Alg. 1 LearnRelayNetworks, from the nodes `run` already has (resume)."""
+    """Alg. 1 LearnRelayNetworks, from the nodes `run` already has (resume); `hand_out` picks what it returns."""
     task, graph, log = run.task, run.graph, run.log
     if not graph:  # lines 2-8: PolicySearch from rho_0 under T_0, ComputeThreshold, add N_0 and its edge
         train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, node_seed(run.seed, 0), log, on_update=run.watch())
         run.finished(0)
     while True:  # line 10
-        k = len(graph) - 1
-        if run.check(list(range(len(graph))), "graph") >= task.schedule.success_target or k + 1 >= max_nodes:
-            break  # "while pi_k does not succeed from rho"
+        k, rate = len(graph) - 1, run.check(list(range(len(graph))), "graph")
+        if not (run.out / "best" / "graph.json").exists() or rate > load_graph(task, run.out / "best")[-1].check:
+            save_graph(task, graph, run.out / "best", run.seed)  # as checked: node k + 1 will refit V_k (refit_parent)
+        if rate >= task.schedule.success_target or k + 1 >= max_nodes:
+            return hand_out(run)  # "while pi_k does not succeed from rho"
         mu = run.next_rho(k)  # line 12: rho_{k+1} = N(Eq. 3's answer, sigma_node^2)
         # lines 11, 13-17: T_{k+1}, PolicySearch on Eq. 4, ComputeThreshold, add N_{k+1} and its edge to N_k
         train_node(task, graph, mu, task.sigma_node, k, node_seed(run.seed, len(graph)), log, on_update=run.watch())
         run.finished(0)
-    return graph
+
+def hand_out(run: Training) -> list[Node]:
+    """Ours: the graph of Alg. 1's best line-10 check as it was then, if later nodes lowered it (all in out/trained)."""
+    best, trained = load_graph(run.task, run.out / "best"), run.out / "trained"
+    shutil.rmtree(trained, ignore_errors=True)
+    if best[-1].check > run.graph[-1].check:
+        run.log(f"handing out the graph of the best check: {len(best)} of {len(run.graph)} nodes (all in {trained})")
+        save_graph(run.task, run.graph, trained, run.seed)
+        for k in range(len(best), len(run.graph)):
+            (run.out / f"node_{k}.pt").unlink()
+        run.graph[:] = best
+        run.finished()
+    return run.graph
 
 def learn_manual(run: Training, max_nodes: int) -> list[Node]:
     """MANUAL (paper, Sec. 4.2): Alg. 1's loop with node k's rho_k, parent and env from subtasks[k]."""
@@ -596,10 +611,8 @@ class Rollouts:
     states: list | None = None  # per episode (T+1, d) env.unwrapped.state if asked for (`execute(states=True)`)
     start_obs = property(lambda self: np.array([o[0] for o in self.obs]))  # (B, obs_dim)
 
-    @functools.cached_property
-    def success(self) -> np.ndarray:
-        """(B,) task.success of each episode, judged when first asked for."""
-        return np.array([self.judge(o, bool(f)) for o, f in zip(self.obs, self.failed)], bool)
+    success = functools.cached_property(  # (B,) task.success of each episode, judged when first asked for
+        lambda self: np.array([self.judge(o, bool(f)) for o, f in zip(self.obs, self.failed)], bool))
 
 def _rollouts(task: Task, graph: list[Node], starts: np.ndarray, seed: int, env_kwargs: dict,
               first: Callable, rule: Callable, ends_fail: bool = False, states: bool = False) -> Rollouts:
@@ -670,9 +683,8 @@ def execute(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_
 def evaluate(task: Task, graph: list[Node], seed: int, n: int | None = None, among: list[int] | None = None,
              start_node: int | None = None):
     """The graph (or the chain `among`) from the ORIGINAL rho on `n` seeded starts (default eval_episodes)."""
-    starts = task.sample_states(task.mu_rho, task.sigma_rho, n or task.schedule.eval_episodes,
-                                np.random.default_rng(seed))
-    return execute(task, graph, starts, seed, start_node, among=among)
+    return execute(task, graph, task.sample_states(task.mu_rho, task.sigma_rho, n or task.schedule.eval_episodes,
+                                                   np.random.default_rng(seed)), seed, start_node, among=among)
 
 def _choose_edge(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray, entered: np.ndarray,
                  rng: np.random.Generator, allowed: np.ndarray) -> np.ndarray:
@@ -724,8 +736,7 @@ def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray, 
 # ---- Checkpoints: graph.json (nodes, edges, thresholds) + node_k.pt (pi_k, V_k) --------
 ARRAYS = {"mu": float, "sigma": float, "zone": float, "starts": float, "start_obs": np.float32, "good": bool}
 
-def save_graph(task: Task, graph: list[Node], out: Path, seed: int, name: str = "graph.json",
-               mode: str = "auto", merge: bool | None = None) -> None:
+def save_graph(task: Task, graph: list[Node], out: Path, seed: int, mode: str = "auto", merge: bool | None = None):
     """Every node's pi_k, V_k in node_k.pt, the rest in graph.json (each file replaced atomically)."""
     out.mkdir(parents=True, exist_ok=True)
     plain = lambda d: {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in d.items()}  # noqa: E731
@@ -736,7 +747,7 @@ def save_graph(task: Task, graph: list[Node], out: Path, seed: int, name: str = 
         m = plain({f.name: getattr(n, f.name) for f in dataclasses.fields(Node) if f.name != "agent"})
         nodes.append({**m, "alg3": n.alg3 and plain(n.alg3), "file": f"node_{k}.pt"})
     meta = {"task": task.name, "seed": seed, "mode": mode, "state_dim": len(task.mu_rho), "nodes": nodes}
-    write_atomic(out / name, json.dumps(meta if merge is None else {**meta, "merge": merge}, indent=1))
+    write_atomic(out / "graph.json", json.dumps(meta if merge is None else {**meta, "merge": merge}, indent=1))
 
 def write_atomic(path: Path, text: str) -> None:
     """Write through a temporary file and a rename: a kill mid-write leaves the previous file intact."""
@@ -744,12 +755,10 @@ def write_atomic(path: Path, text: str) -> None:
     tmp.write_text(text)
     os.replace(tmp, path)
 
-def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "graph.json",
-               mode: str | None = None) -> list[Node]:
+def load_graph(task: Task, out: Path, seed: int | None = None, mode: str | None = None) -> list[Node]:
     """Load a saved graph; RelayError (one line) on a missing, corrupt or mismatched one."""
-    path = Path(out) / name
-    if not path.exists():
-        raise RelayError(f"no saved graph in {out} ({name} missing)")
+    if not (path := Path(out) / "graph.json").exists():
+        raise RelayError(f"no saved graph in {out} (graph.json missing)")
     try:
         nodes_meta = (meta := json.loads(path.read_text()))["nodes"]
     except (ValueError, KeyError, TypeError) as e:
@@ -777,14 +786,17 @@ def load_graph(task: Task, out: Path, seed: int | None = None, name: str = "grap
     return graph
 
 # ---- CLI: python relay.py TASK [--out DIR] [--seed N] [--resume] [--evaluate DIR] ...-----------
-def summary(task: Task, graph: list[Node], ev: Rollouts, seed: int, wall: float | None) -> dict:
-    """The CLI's result: the graph from rho, node 0 alone from the same starts; `wall`: None if not all trained."""
+def summary(task: Task, graph: list[Node], ev: Rollouts, seed: int, wall: float | None, out: Path) -> dict:
+    """The CLI's result: the graph from rho, node 0 alone from the same starts; `wall`: None if not all trained;
+    samples, seconds and Alg. 1's checks of every node trained (`hand_out`'s out/trained, else the graph's)."""
+    trained = load_graph(task, out / "trained") if (out / "trained" / "graph.json").exists() else graph
     def result(ro):  # success, mean return and the task's per-episode measures (Task.measures)
         return {"success_rate": float(ro.success.mean()), "mean_return": float(ro.returns.mean()),
                 **{f"mean_{k}": float(np.mean([fn(o) for o in ro.obs])) for k, fn in task.measures.items()}}
-    return {"task": task.name, "seed": seed, "nodes": len(graph), "samples": int(sum(n.samples for n in graph)),
-            "checks": [n.check for n in graph], "wall_seconds": None if wall is None else round(wall, 1),
-            "node_seconds": round(sum(n.seconds for n in graph), 1), "eval_episodes": len(ev.returns), **result(ev),
+    return {"task": task.name, "seed": seed, "nodes": len(graph), "trained_nodes": len(trained), "samples":
+            int(sum(n.samples for n in trained)), "checks": [n.check for n in trained], "wall_seconds": None if wall
+            is None else round(wall, 1), "node_seconds": round(sum(n.seconds for n in trained), 1),
+            "eval_episodes": len(ev.returns), **result(ev),
             "root_alone": result(execute(task, graph[:1], ev.starts, seed)) if len(graph) > 1 else None,
             "per_node": [{"node": k, "parent": n.parent, "mu_rho": np.round(n.mu, 4).tolist(), "v_bar": n.v_bar,
                           "samples": n.samples, "seconds": round(n.seconds, 1)} for k, n in enumerate(graph)]}
@@ -796,8 +808,9 @@ def print_summary(s: dict, log=print) -> None:
     for n in s["per_node"]:
         log(f"{n['node']:>4} {str(n['parent']):>6} {'[' + ', '.join(f'{v:.2f}' for v in n['mu_rho']) + ']':<36} "
             f"{n['v_bar']:>12.1f} {n['samples']:>9,d} {n['seconds']:>8.1f}")
-    wall = s["wall_seconds"]
-    log(f"task {s['task']}, seed {s['seed']}: {s['nodes']} node{'s' * (s['nodes'] != 1)}, {s['samples']:,d} samples, "
+    wall, trained = s["wall_seconds"], s.get("trained_nodes", s["nodes"])
+    log(f"task {s['task']}, seed {s['seed']}: {s['nodes']} node{'s' * (s['nodes'] != 1)}"
+        + f" (of {trained} trained)" * (trained != s["nodes"]) + f", {s['samples']:,d} samples, "
         + (f"{wall:.0f} s; " if wall is not None else f"{s['node_seconds']:.0f} s of node training; ")
         + f"success from rho {100 * s['success_rate']:.0f}% over {s['eval_episodes']} fresh rollouts, mean return "
         f"{s['mean_return']:.1f}" + measures(s))
@@ -831,7 +844,6 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["auto", "manual"], help="Alg. 1 with Eq. 3, or the task's subtasks (MANUAL)")
     p.add_argument("--chains", type=_count("--chains"), help="Alg. 2: this many chains from the task's chain roots")
     p.add_argument("--no-merge", action="store_true", help="with --chains: never merge (the paper's Gamma')")
-    p.add_argument("--render", action="store_true", help="with --evaluate: DIR/graph.gif, labelled by node in control")
     return p
 
 def main(argv=None) -> int:
@@ -839,8 +851,6 @@ def main(argv=None) -> int:
     args = (p := parser()).parse_args(argv)
     if args.no_merge and args.chains is None:
         p.error("--no-merge needs --chains N")
-    if args.render and args.evaluate is None:
-        p.error("--render needs --evaluate DIR")
     torch.set_num_threads(1)  # small networks: 1 thread is as fast as 2 (benchmark/ppo_vs_sb3.py)
     out = None
     try:
@@ -854,11 +864,7 @@ def main(argv=None) -> int:
             raise RelayError(f"run folder {args.evaluate} "
                              + ("is a file, not a folder" if args.evaluate.exists() else "does not exist"))
         graph = load_graph(task, args.evaluate)  # --evaluate DIR
-        print_summary(summary(task, graph, evaluate(task, graph, args.seed + 7), args.seed, None))
-        if args.render:  # the first of those starts, filmed (the GIF writer is a script beside this file)
-            sys.path.insert(0, str(Path(__file__).resolve().parent / "experiments"))
-            n = __import__("render").render_graph(task, graph, args.evaluate / "graph.gif", args.seed + 7)
-            print(f"{args.evaluate / 'graph.gif'}: one episode from rho, {n} frames, coloured by the node in control")
+        print_summary(summary(task, graph, evaluate(task, graph, args.seed + 7), args.seed, None, args.evaluate))
         return 0
     except RelayError as e:
         print(f"relay.py: error: {e}", file=sys.stderr)
@@ -895,7 +901,7 @@ def train_folder(task: Task, out: Path, args) -> int:
     graph = learn_relay_networks(task, out, args.seed, args.resume, args.max_nodes, mode=mode, chains=args.chains,
                                  merge=not args.no_merge)
     s = summary(task, graph, evaluate(task, graph, args.seed + 7), args.seed,
-                None if args.resume else time.perf_counter() - t0)
+                None if args.resume else time.perf_counter() - t0, out)
     s.update(method=mode.upper(), **({} if args.chains is None else {"merge": not args.no_merge}))
     write_atomic(out / "summary.json", json.dumps(s, indent=1))  # last: a readable one means the run ended
     print_summary(s)

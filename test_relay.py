@@ -580,6 +580,35 @@ def test_alg1_line12_gives_each_next_node_eq3s_answer_and_line17_its_edge_to_the
         np.testing.assert_allclose(graph[k].mu, answers[k - 1], atol=5e-4)  # rho_k's mean is Eq. 3's answer
         np.testing.assert_array_equal(graph[k].sigma, task.sigma_node)
 
+def test_alg1_hands_out_its_best_checked_graph_as_it_was_at_that_check(tmp_path):
+    # a success rule switched by the training log, so that on any machine the 2-node graph's line-10 check is the
+    # best (100 %), the 1- and 3-node ones 0 %; node 2 (done after two checks of its own) refits V_1 in between
+    on = {"now": False}
+    def log(line):
+        on["now"] = {"[node 1] done": True, "[node 2] done": False}.get(line[:13], on["now"])
+    task = small_task(success_target=2.0, max_nodes=3, node_steps=512, success=lambda obs, failed: on["now"])
+    graph = relay.learn_relay_networks(task, tmp_path, seed=0, log=log)
+    trained, best = relay.load_graph(task, tmp_path / "trained"), relay.load_graph(task, tmp_path / "best")
+    assert [n.check for n in trained] == [0.0, 1.0, 0.0] and trained[2].done
+    assert len(graph) == 2 and graph[1].check == 1.0
+    obs = task.obs_of_state(task.sample_states(task.mu_rho, task.sigma_node, 50, np.random.default_rng(0)))
+    v_handed, v_trained = relay.value(graph[1], obs), relay.value(trained[1], obs)
+    assert not np.allclose(v_handed, v_trained)  # node 2's hand-over regression changed V_1 after the check ...
+    np.testing.assert_array_equal(v_handed, relay.value(best[1], obs))  # ... and node 1 is handed out as checked
+    assert graph[1].v_bar == best[1].v_bar != trained[1].v_bar
+    # the run folder holds what was handed out (a resume or --evaluate loads it); the summary counts every node
+    assert len(relay.load_graph(task, tmp_path)) == 2 and not (tmp_path / "node_2.pt").exists()
+    s = relay.summary(task, graph, relay.evaluate(task, graph, 7), 0, None, tmp_path)
+    assert (s["nodes"], s["trained_nodes"], s["checks"]) == (2, 3, [0.0, 1.0, 0.0])
+    assert s["samples"] == sum(n.samples for n in trained) > sum(n.samples for n in graph)
+
+
+def test_alg1_hands_out_the_graph_it_built_when_its_last_check_is_the_best(tmp_path):
+    task = small_task(success_target=2.0, max_nodes=2, success=lambda obs, failed: True)  # every check 100 %
+    graph = relay.learn_relay_networks(task, tmp_path, seed=0, log=lambda *_: None)
+    assert len(graph) == 2 and not (tmp_path / "trained").exists()  # a tie goes to the graph Alg. 1 built
+
+
 def test_resume_is_the_same_as_an_uninterrupted_run(tmp_path):
     task = small_task(success_target=2.0)
     full = relay.learn_relay_networks(task, tmp_path / "a", seed=3, log=lambda *_: None)
@@ -1354,12 +1383,6 @@ def test_render_script_draws_the_graph_with_the_node_in_control(tmp_path):
     assert gif.n_frames > 100  # 400 steps, every 2nd
     corner = np.array(gif.convert("RGB"))[2, 2]  # the frame's border has the colour of the node in control
     assert tuple(corner) in [render.NODE_COLOURS[0], render.NODE_COLOURS[1]]
-    first = (tmp_path / "graph.gif").read_bytes()
-    (tmp_path / "graph.gif").unlink()
-    p = run_cli("cartpole", "--evaluate", str(tmp_path), "--episodes", "2", "--render")  # the same GIF, from relay.py
-    assert p.returncode == 0 and "graph.gif" in p.stdout and (tmp_path / "graph.gif").read_bytes() == first, p.stderr
-    p = run_cli("cartpole", "--render")
-    assert p.returncode == 2 and "--render needs --evaluate DIR" in p.stderr
     p = run_script("render.py", "cartpole", str(tmp_path / "nothing"))
     assert p.returncode == 2 and "does not exist" in p.stderr and "Traceback" not in p.stderr
 
