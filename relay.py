@@ -272,9 +272,8 @@ def require_positive_bonus(parent: Node) -> None:
     if parent.alg3 is None:
         raise RelayError("a node saved without Alg. 3's labelled starts cannot be a parent here; train it again")
     if not (R_bar := parent.alg3["R_bar"]) > 0:
-        raise RelayError(f"Eq. 4's relay bonus alpha * V needs returns above 0, but R-bar of the parent node is "
-                         f"{R_bar:.3g}: shift the task's rewards up by a constant so that every step's "
-                         "reward is >= 0 (e.g. gymnasium.wrappers.TransformReward) and train again")
+        raise RelayError(f"Eq. 4's relay bonus alpha * V needs returns above 0, but the parent's R-bar is {R_bar:.3g}: "
+                         "shift the task's rewards up so that each step's is >= 0 (gymnasium.wrappers.TransformReward)")
 
 # ---- PolicySearch (Alg. 1 lines 5, 14), the additional value regression, ComputeThreshold (6, 15) ---
 class StartFrom(gym.Wrapper):
@@ -473,7 +472,8 @@ def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = Fa
         raise RelayError("--chains is Alg. 2 over Eq. 3's chains; MANUAL mode lists its own subtasks")
     if chains is not None and chains > len(task.alg2.roots):
         raise RelayError(f"--chains {chains}: task {task.name!r} has {len(task.alg2.roots)} chain root(s) (Alg2.roots)")
-    graph = load_graph(task, out, seed, mode=mode) if resume and (out / "graph.json").exists() else []
+    src = out / "trained" if (out / "trained" / "graph.json").exists() else out  # `hand_out`'s: every trained node
+    graph = load_graph(task, src, seed, mode=mode) if resume and (src / "graph.json").exists() else []
     if graph and chains is not None and json.loads((out / "graph.json").read_text()).get("merge", True) != merge:
         raise RelayError(f"{out} was trained {'without' if merge else 'with'} merging; resume it the same way")
     if resume:
@@ -493,6 +493,7 @@ def alg1(run: Training, max_nodes: int) -> list[Node]:
     """Alg. 1 LearnRelayNetworks, from the nodes `run` already has (resume); `hand_out` picks what it returns."""
     task, graph, log = run.task, run.graph, run.log
     if not graph:  # lines 2-8: PolicySearch from rho_0 under T_0, ComputeThreshold, add N_0 and its edge
+        shutil.rmtree(run.out / "best", ignore_errors=True)  # not an earlier run's
         train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, node_seed(run.seed, 0), log, on_update=run.watch())
         run.finished(0)
     while True:  # line 10
@@ -512,11 +513,11 @@ def hand_out(run: Training) -> list[Node]:
     shutil.rmtree(trained, ignore_errors=True)
     if best[-1].check > run.graph[-1].check:
         run.log(f"handing out the graph of the best check: {len(best)} of {len(run.graph)} nodes (all in {trained})")
-        save_graph(run.task, run.graph, trained, run.seed)
-        for k in range(len(best), len(run.graph)):
-            (run.out / f"node_{k}.pt").unlink()
-        run.graph[:] = best
+        save_graph(run.task, run.graph, trained, run.seed)  # first: a resume goes on from every trained node
+        n, run.graph[:] = len(run.graph), best
         run.finished()
+        for k in range(len(best), n):
+            (run.out / f"node_{k}.pt").unlink(missing_ok=True)
     return run.graph
 
 def learn_manual(run: Training, max_nodes: int) -> list[Node]:

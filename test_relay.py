@@ -601,6 +601,17 @@ def test_alg1_hands_out_its_best_checked_graph_as_it_was_at_that_check(tmp_path)
     s = relay.summary(task, graph, relay.evaluate(task, graph, 7), 0, None, tmp_path)
     assert (s["nodes"], s["trained_nodes"], s["checks"]) == (2, 3, [0.0, 1.0, 0.0])
     assert s["samples"] == sum(n.samples for n in trained) > sum(n.samples for n in graph)
+    # a resume goes on from every trained node (out/trained): nothing to train, the same graph handed out
+    lines = []
+    resumed = relay.learn_relay_networks(task, tmp_path, seed=0, resume=True, log=lines.append)
+    assert len(resumed) == 2 and not any(line.startswith("[node") for line in lines)
+    np.testing.assert_array_equal(relay.value(resumed[1], obs), v_handed)
+    assert len(relay.load_graph(task, tmp_path / "trained")) == 3
+    # the baselines count every node AUTO trained, and start an interrupted AUTO run afresh, folders too
+    assert len(baselines.all_trained(task, tmp_path, graph)) == 3
+    assert baselines.all_trained(task, tmp_path / "best", graph) is graph  # no trained/: the graph is all
+    baselines._start_afresh(tmp_path)
+    assert not any(tmp_path.iterdir())
 
 
 def test_alg1_hands_out_the_graph_it_built_when_its_last_check_is_the_best(tmp_path):

@@ -123,7 +123,15 @@ def _start_afresh(folder: Path) -> None:
     starts again (its testing curve lived only in memory)."""
     if (folder / "graph.json").exists():
         for f in folder.iterdir():
-            f.unlink()
+            if f.is_dir():  # relay.hand_out's best/ and trained/
+                shutil.rmtree(f)
+            else:
+                f.unlink()
+
+
+def all_trained(task: Task, folder: Path, graph: list[Node]) -> list[Node]:
+    """Every node AUTO trained: relay.hand_out's folder/trained where it handed out fewer, else `graph`."""
+    return load_graph(task, folder / "trained") if (folder / "trained" / "graph.json").exists() else graph
 
 
 METHODS = ("AUTO", "MANUAL", "ONE", "NR", "CL")
@@ -144,7 +152,8 @@ def compare(task: Task, out: Path, seeds: list[int], every: int, episodes: int, 
             if rfile.exists():
                 results.append(json.loads(rfile.read_text()))
                 if method == "AUTO":
-                    auto = auto_trained = load_graph(task, folder)
+                    auto = load_graph(task, folder)
+                    auto_trained = all_trained(task, folder, auto)
                 continue
             if method in ("ONE", "NR", "CL") and auto is None:
                 raise RelayError(f"{method} needs AUTO's graph for seed {seed}: include AUTO in the methods")
@@ -155,10 +164,10 @@ def compare(task: Task, out: Path, seeds: list[int], every: int, episodes: int, 
             if method in ("AUTO", "MANUAL"):
                 _start_afresh(folder)
                 with recording_confusion(100 if method == "AUTO" else 0) as matrices:
-                    graph = trained = learn_relay_networks(task, folder, seed, log=log, mode=method.lower(),
-                                                           curve=curve)
+                    graph = learn_relay_networks(task, folder, seed, log=log, mode=method.lower(), curve=curve)
+                trained = all_trained(task, folder, graph)
                 if method == "AUTO":
-                    auto = auto_trained = graph
+                    auto, auto_trained = graph, trained
                     (folder / "confusion.json").write_text(json.dumps(matrices, indent=1))
             else:
                 if method == "ONE":
@@ -281,7 +290,8 @@ def alpha_sweep(task: Task, out: Path, seeds: list[int], alphas: list[float], ev
                                   if r["samples"] <= meta["nodes"][0]["samples"]]
                     curve.next = (curve.rows[-1]["samples"] // every + 1) * every if curve.rows else every
                 learn_relay_networks(configured(task, alpha=a), folder, seed, log=log, curve=curve, resume=resume)
-                graph = trained = load_graph(task, folder)
+                graph = load_graph(task, folder)
+                trained = all_trained(task, folder, graph)
                 ev = execute(task, graph, curve.starts, curve.seed)
                 rfile.write_text(json.dumps({"alpha": a, "seed": seed, "nodes": len(graph),
                                              "samples": int(sum(n.samples for n in trained)),
@@ -299,7 +309,8 @@ def size_sweep(task: Task, out: Path, seeds: list[int], fractions: list[float], 
     rows = []
     for seed in seeds:
         compare(task, compare_out, [seed], every, episodes, log, methods=("AUTO",), write=False)
-        auto = trained = load_graph(task, compare_out / f"seed{seed}" / "auto")
+        auto = load_graph(task, compare_out / f"seed{seed}" / "auto")
+        trained = all_trained(task, compare_out / f"seed{seed}" / "auto", auto)
         for f in fractions:
             folder = out / f"size{f:g}" / f"seed{seed}"
             rfile = folder / "result.json"
