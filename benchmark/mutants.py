@@ -100,7 +100,8 @@ MUTANTS = [
      'kept = last if node.done else best', "kept = last",
      "best_checked or keeps_its_best"),
     ("hand_out_truncates", "Alg. 1 hands out its best-checked graph with each V as it was at that check",
-     "run.graph[:] = best", "run.graph[:] = run.graph[:len(best)]", "hands_out"),
+     "n, run.graph[:] = len(run.graph), best",
+     "n, run.graph[:] = len(run.graph), run.graph[:len(best)]", "hands_out"),
     ("hand_out_last", "Alg. 1 hands out its best-checked graph, not always the last",
      "if best[-1].check > run.graph[-1].check:", "if False:", "hands_out"),
 ]
