@@ -91,7 +91,6 @@ class Task:
     reset_to: Callable = lambda env, s, seed=None: env.reset(seed=seed, options={"state": s})[0]  # -> obs
     angles: tuple = ()  # state entries that are angles: differences wrapped to [-pi, pi)
     alpha: float = 30.0  # Eq. 4 relay bonus weight (paper: 30 in every experiment)
-    trust_z: float = 4.0  # zones and Eq. 3 hold only states within this many std of the node's data (`in_zone`)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     schedule: Schedule = field(default_factory=Schedule)
     subtasks: list[Subtask] | None = None  # MANUAL mode: the nodes, in training order
@@ -143,11 +142,12 @@ def value(node: Node, obs: np.ndarray) -> np.ndarray:
     with torch.no_grad():
         return node.agent.value(obs).numpy().astype(np.float64)
 
+TRUST_Z = 4.0  # ours: zones and Eq. 3 hold only states within this many std of the node's data (`in_zone`)
 def in_zone(task: Task, node: Node, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The good zone {V_k(s) > V-bar_k} (B,) bool, and V_k (B,). V_k is known only where pi_k has been, so
-    outside are (ours) states that end a root's T_0 and (the trust region) any obs entry > trust_z std out."""
+    outside are (ours) states that end a root's T_0 and (the trust region) any obs entry > TRUST_Z std out."""
     v = value(node, obs)
-    zone = (v > node.v_bar) & (np.abs(obs_z(node, obs)).max(-1) <= task.trust_z)
+    zone = (v > node.v_bar) & (np.abs(obs_z(node, obs)).max(-1) <= TRUST_Z)
     if node.parent is None and task.root_termination is not None:
         zone &= ~np.asarray(task.root_termination(obs), bool)
     return zone, v
@@ -232,10 +232,10 @@ def value_of_state(task: Task, node: Node) -> Callable[[torch.Tensor], torch.Ten
     return lambda s: node.agent.value(task.obs_of_state(s, torch).float()[None])[0].double()
 
 def trust_constraint(task: Task, node: Node) -> Callable:
-    """`in_zone`'s trust test as C(s) >= 0: trust_z -/+ z(s) >= 0 for each observation entry."""
+    """`in_zone`'s trust test as C(s) >= 0: TRUST_Z -/+ z(s) >= 0 for each observation entry."""
     def constraint(s, xp=torch):
         z = obs_z(node, task.obs_of_state(s, xp), xp)
-        return torch.cat([task.trust_z - z, task.trust_z + z])
+        return torch.cat([TRUST_Z - z, TRUST_Z + z])
     return constraint
 
 def solve_eq3(task: Task, node: Node) -> tuple[np.ndarray, dict]:
@@ -455,7 +455,7 @@ class Training:
         mu, info = solve_eq3(task, node)
         self.log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{len(self.graph)} = {np.round(mu, 3).tolist()}  V_{k} = "
                  f"{info['v']:.1f} (V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}"
-                 + f" (re-solved inside the trust region, trust_z {task.trust_z:g})" * info["trust_resolved"])
+                 + f" (re-solved inside the trust region, {TRUST_Z:g} std)" * info["trust_resolved"])
         return mu
 
 def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = False, max_nodes: int | None = None,

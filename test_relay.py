@@ -272,19 +272,21 @@ def test_eq3_differentiates_through_a_real_value_network():
 
 
 
-def test_the_trust_region_leaves_states_far_from_the_nodes_data_out_of_its_zone():
+def test_the_trust_region_leaves_states_far_from_the_nodes_data_out_of_its_zone(monkeypatch):
     task = relay.cartpole_task()
     node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=1), v_bar=-1e9)  # V > V-bar anywhere
     node.agent.obs_rms.mean[:], node.agent.obs_rms.var[:] = 0.0, 1.0  # it saw each entry as N(0, 1)
     obs = task.obs_of_state(np.array([[0, 0.1, 0, 3.9], [0, 0.1, 0, 4.1]])).astype(np.float32)  # theta_dot 3.9, 4.1 std
-    assert task.trust_z == 4.0 and relay.in_zone(task, node, obs)[0].tolist() == [True, False]
-    assert relay.in_zone(relay.configured(task, trust_z=5.0), node, obs)[0].tolist() == [True, True]
+    assert relay.TRUST_Z == 4.0 and relay.in_zone(task, node, obs)[0].tolist() == [True, False]
+    monkeypatch.setattr(relay, "TRUST_Z", 5.0)
+    assert relay.in_zone(task, node, obs)[0].tolist() == [True, True]
+    assert not any(f.name == "trust_z" for f in dataclasses.fields(relay.Task))  # one rule for every task
 
-def test_eq3_stays_inside_the_zones_trust_region():
+def test_eq3_stays_inside_the_zones_trust_region(monkeypatch):
     # V rises with the cart position x only, so from an upright root's data it also rates the
     # hanging mu_rho as good: the plain Eq. 3 answer hangs (theta = pi), |z| = 20 in cos(theta)
     # from what the node trained on, outside the zone of in_zone. solve_eq3 re-solves with the
-    # trust test and stops where cos(theta) = 1 - trust_z * std = 0.6.
+    # trust test and stops where cos(theta) = 1 - TRUST_Z * std = 0.6.
     task = relay.cartpole_task()
     node = relay.Node(task.mu_rho0, task.sigma_rho0, None, value_agent(5, 1, feature=0), w=1.0)
     node.agent.obs_rms.mean[1], node.agent.obs_rms.var[1] = 1.0, 0.1 ** 2  # the root saw cos(theta) = 1 +- 0.1
@@ -293,13 +295,13 @@ def test_eq3_stays_inside_the_zones_trust_region():
     plain, _ = relay.next_mu_rho(V, node.v_bar, node.mu, task.mu_rho, node.w, task.constraint,
                                  list(zip(task.state_low, task.state_high)), task.difference)
     assert math.cos(plain[1]) == pytest.approx(-1.0, abs=1e-3) and plain[0] == pytest.approx(-0.3, abs=1e-3)
-    assert task.trust_z == 4.0  # every task's default
+    assert relay.TRUST_Z == 4.0  # every task's
     mu, info = relay.solve_eq3(task, node)
     assert info["trust_resolved"] and info["success"]
     assert math.cos(mu[1]) == pytest.approx(0.6, abs=1e-3) and mu[0] == pytest.approx(-0.3, abs=1e-3)
     assert float(relay.trust_constraint(task, node)(torch.as_tensor(mu)).min()) >= -1e-6
     assert float(V(torch.as_tensor(mu)).detach()) >= node.v_bar - 1e-6
-    task.trust_z = 25.0  # the plain answer passes the test: kept as it is, to the bit
+    monkeypatch.setattr(relay, "TRUST_Z", 25.0)  # the plain answer passes the test: kept as it is, to the bit
     same, info = relay.solve_eq3(task, node)
     assert not info["trust_resolved"] and same.tobytes() == plain.tobytes()
 
@@ -695,6 +697,17 @@ def test_the_readmes_own_task_example_is_the_file_the_tests_train():
     assert "```python\n" + PENDULUM.read_text() + "```" in text
 
 
+def test_every_task_field_with_a_default_is_set_by_some_task():
+    # a Task field no task sets is one rule for every task: a constant, not data (alpha: the paper's 30
+    # in every experiment, a number the alpha sweep of experiments/baselines.py sets)
+    tasks = [make() for make in relay.TASKS.values()] + [relay.get_task(str(PENDULUM))]
+    for f in dataclasses.fields(relay.Task):
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING or f.name == "alpha":
+            continue
+        default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
+        assert any(getattr(t, f.name) is not default and getattr(t, f.name) != default for t in tasks), f.name
+
+
 def test_a_task_whose_returns_are_below_zero_is_refused_before_its_child_trains(tmp_path):
     raw = pendulum_task(make_env=lambda **kw: gym.make("Pendulum-v1", **kw), success_target=2.0)  # r in [-16.3, 0]
     with pytest.raises(relay.RelayError, match="needs returns above 0.*shift the task's rewards up"):
@@ -752,6 +765,43 @@ def test_failures_cli_runs_the_graph_with_a_threshold_set_by_v_bar_and_rejects_a
     for bad in ("0=abc", "0=nan", "0=inf"):
         assert failures.main(["cartpole", str(tmp_path), "--v-bar", bad]) == 2
         assert f"got '{bad}'" in capsys.readouterr().err
+
+
+def test_failures_replay_restarts_a_node_where_it_took_control_and_judges_the_episode_joined_and_cut():
+    # every episode starts under the child and hands over to the root at step 5; success needs the
+    # episode's own start (sin theta 0.56; the hand-over state's is 0.43) and exactly the 30-step limit,
+    # so a replay judged alone or not cut at the limit is a failure
+    task = small_task(limit=30, mu_rho=np.array([0.0, 0.6, 0.0, -2.0]), sigma_rho=np.full(4, 1e-3),
+                      success=lambda obs, failed: not failed and len(obs) == 31 and obs[0, 2] > 0.55)
+    graph = two_node_graph(task, v_bar=0.0)
+    with torch.no_grad():
+        graph[1].agent.v[-1].bias.fill_(1e6)  # the child's V above the root's: the child starts (highest V)
+    graph[0].v_bar = float(relay.value(graph[0], task.obs_of_state(np.array([[0, 0.45, 0, 0]])).astype(np.float32))[0])
+    ro = relay.evaluate(task, graph, 3, 6)
+    assert [int(np.argmax(a == 0)) for a in ro.active] == [5] * 6 and ro.success.all()
+    r = failures.replay_report(task, graph, seed=3, n=6, k=0, copies=3)
+    assert r["groups"] == {"succeeded": {"episodes": 6, "plain_replay_repeats": 1.0, "copies_success": 1.0,
+                                         "states_both_ways": 0}}
+    never = failures.replay_report(task, graph, seed=3, n=6, k=1, copies=3)["groups"]["succeeded"]
+    assert never["episodes"] == 6 and never["copies_success"] == 1.0  # the child from step 0: the episodes again
+
+
+def test_failures_sampled_draws_actions_from_each_policys_gaussian_and_writes_no_report(tmp_path, capsys):
+    agent, obs = Agent(5, 1, (8, 8), init_log_std=0.0), np.zeros((4, 5), np.float32)
+    drawn = failures.Sampled(agent).act(obs, True, torch.Generator().manual_seed(0))
+    np.testing.assert_array_equal(drawn, agent.act(obs, False, torch.Generator().manual_seed(0)))
+    assert not np.allclose(drawn, agent.act(obs, True))
+    task = relay.cartpole_task()
+    relay.save_graph(task, two_node_graph(task, v_bar=50.0), tmp_path, seed=0)
+    assert failures.main(["cartpole", str(tmp_path), "--episodes", "2", "--sampled"]) == 0
+    assert "outcomes: " in capsys.readouterr().out and not (tmp_path / "failures.json").exists()
+    assert failures.main(["cartpole", str(tmp_path), "--episodes", "2", "--replay", "0", "--copies", "1"]) == 0
+    assert "replay: node 0 took control in none of these episodes" in capsys.readouterr().out
+    assert failures.main(["cartpole", str(tmp_path), "--episodes", "2", "--replay", "1", "--copies", "1"]) == 0
+    assert "replayed from where node 1 took control, judged episodes (2)" in capsys.readouterr().out
+    assert "replay" in json.loads((tmp_path / "failures.json").read_text())
+    assert failures.main(["cartpole", str(tmp_path), "--replay", "2"]) == 2
+    assert capsys.readouterr().err.strip() == "failures.py: error: --replay wants a node of the graph (0-1), got 2"
 
 
 def test_failures_start_node_starts_every_rollout_there_and_rejects_a_node_not_in_the_graph(tmp_path, capsys):
@@ -1123,7 +1173,7 @@ def test_passive_arms_charges_node_0_for_its_arm_commands_only():
     assert np.all(out.sigma_rho[arms] == 0.5) and np.all(out.sigma_rho[[13 + j for j in arms]] == 2.0)
 
 
-def test_a_subtask_without_mu_starts_where_its_parent_first_leaves_its_zone():
+def test_a_subtask_without_mu_starts_where_its_parent_first_leaves_its_zone(monkeypatch):
     task = relay.configured(relay.humanoid_task(), threshold_samples=2)  # 2M = 4 rollouts
     st = task.subtasks[1]
     assert st.mu is None and st.parent == 0  # the humanoid's node 1
@@ -1148,8 +1198,9 @@ def test_a_subtask_without_mu_starts_where_its_parent_first_leaves_its_zone():
     assert len(first) >= 2 and mu[0] == 0.0 and sigma[0] == 0.0  # x: fixed by the box, not fitted
     np.testing.assert_allclose(mu[1:], first.mean(0)[1:])
     np.testing.assert_allclose(sigma[1:], np.maximum(first.std(0), st.sigma)[1:])
+    monkeypatch.setattr(relay, "TRUST_Z", np.inf)
     with pytest.raises(relay.RelayError, match="never left its zone"):
-        relay.zone_exits(dataclasses.replace(task, trust_z=np.inf, root_termination=None),
+        relay.zone_exits(dataclasses.replace(task, root_termination=None),
                          [dataclasses.replace(node, v_bar=-np.inf)], st, seed=0)  # a zone that holds every state
     with pytest.raises(relay.RelayError, match="needs a parent"):
         relay.zone_exits(task, [node], dataclasses.replace(st, parent=None), seed=0)

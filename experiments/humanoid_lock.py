@@ -25,7 +25,7 @@ non-parent switching (task.switching = "any").
 Why a range and not a hinge locked at one angle (lo == hi, which `lock` also takes): a locked
 hinge has q_dot ~ 0 in all of node 0's data, so node 0's observation normaliser divides that
 entry by ~0.05 rad/s; under the real physics a joint moving at 1 rad/s is then ~20 std out, past
-the trust test of node 0's zone (Task.trust_z = 4) and clipped (obs_clip 10) at its policy's
+the trust test of node 0's zone (relay.TRUST_Z = 4) and clipped (obs_clip 10) at its policy's
 input, so node 1 could never hand over and node 0 would see noise.
 """
 import dataclasses
