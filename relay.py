@@ -682,10 +682,10 @@ def execute(task: Task, graph: list[Node], starts: np.ndarray, seed: int, start_
         _switch(task, graph, active, obs, rng, allowed), np.zeros(len(obs), bool), np.zeros(len(obs))), states=states)
 
 def evaluate(task: Task, graph: list[Node], seed: int, n: int | None = None, among: list[int] | None = None,
-             start_node: int | None = None):
+             start_node: int | None = None, states: bool = False):
     """The graph (or the chain `among`) from the ORIGINAL rho on `n` seeded starts (default eval_episodes)."""
     return execute(task, graph, task.sample_states(task.mu_rho, task.sigma_rho, n or task.schedule.eval_episodes,
-                                                   np.random.default_rng(seed)), seed, start_node, among=among)
+                   np.random.default_rng(seed)), seed, start_node, among=among, states=states)
 
 def _choose_edge(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray, entered: np.ndarray,
                  rng: np.random.Generator, allowed: np.ndarray) -> np.ndarray:

@@ -779,10 +779,10 @@ def test_failures_replay_restarts_a_node_where_it_took_control_and_judges_the_ep
     graph[0].v_bar = float(relay.value(graph[0], task.obs_of_state(np.array([[0, 0.45, 0, 0]])).astype(np.float32))[0])
     ro = relay.evaluate(task, graph, 3, 6)
     assert [int(np.argmax(a == 0)) for a in ro.active] == [5] * 6 and ro.success.all()
-    r = failures.replay_report(task, graph, seed=3, n=6, k=0, copies=3)
+    r = failures.failure_report(task, graph, seed=3, n=6, replay=0, copies=3)["replay"]
     assert r["groups"] == {"succeeded": {"episodes": 6, "plain_replay_repeats": 1.0, "copies_success": 1.0,
                                          "states_both_ways": 0}}
-    never = failures.replay_report(task, graph, seed=3, n=6, k=1, copies=3)["groups"]["succeeded"]
+    never = failures.failure_report(task, graph, seed=3, n=6, replay=1, copies=3)["replay"]["groups"]["succeeded"]
     assert never["episodes"] == 6 and never["copies_success"] == 1.0  # the child from step 0: the episodes again
 
 

@@ -59,11 +59,13 @@ def outcome(ro: relay.Rollouts) -> np.ndarray:
     return np.where(ro.success, "succeeded", np.where(ro.failed, "ended by T", "judged"))
 
 
-def failure_report(task: relay.Task, graph: list, seed: int, n: int, start_node: int | None = None) -> dict:
+def failure_report(task: relay.Task, graph: list, seed: int, n: int, start_node: int | None = None,
+                   replay: int | None = None, copies: int = 8) -> dict:
     """The graph from rho (`n` starts, seed `seed`; as relay.evaluate, or all at `start_node`): the node in control
     after the first hand-overs, failures by the node in control at the end, and per node the quartiles of V_k
-    where it took control and the median steps it kept it, failed and successful apart."""
-    ro = relay.evaluate(task, graph, seed, n, start_node=start_node)
+    where it took control and the median steps it kept it, failed and successful apart; with `replay` = K,
+    `replay_report` of node K on the same rollouts."""
+    ro = relay.evaluate(task, graph, seed, n, start_node=start_node, states=replay is not None)
     ok = ro.success
     report = {"episodes": len(ok), "success_rate": float(ok.mean()), "start_node": start_node,
               "first_in_control": np.bincount([int(a[0]) for a in ro.active], minlength=len(graph)).tolist(),
@@ -78,21 +80,21 @@ def failure_report(task: relay.Task, graph: list, seed: int, n: int, start_node:
             row[name] = {"episodes": len(got), "v_quartiles": np.percentile(v, [25, 50, 75]).tolist() if got else None,
                          "median_steps": float(np.median([s for _, (_, s) in got])) if got else None}
         report["nodes"].append(row)
+    if replay is not None:
+        report["replay"] = replay_report(task, graph, ro, replay, copies, seed)
     return report
 
 
-def replay_report(task: relay.Task, graph: list, seed: int, n: int, k: int, copies: int) -> dict:
-    """For each of the `n` episodes from rho (relay.evaluate's starts) in which node k took control, node k's
-    chain again from the state it took control in, and from `copies` states drawn around it with rho's std.
+def replay_report(task: relay.Task, graph: list, ro: relay.Rollouts, k: int, copies: int, seed: int) -> dict:
+    """For each episode of `ro` (rollouts with their states) in which node k took control, node k's chain
+    again from the state it took control in, and from `copies` states drawn around it with rho's std.
     Each replay is judged joined to the episode before the hand-over, cut at the env's step limit. Per
     outcome of the original episode: how often the plain replay repeats it (the physics rebuilt from a
     state), the mean success of the copies, and how many handed states have copies that both succeed and fail."""
-    starts = task.sample_states(task.mu_rho, task.sigma_rho, n, np.random.default_rng(seed))
-    ro = relay.execute(task, graph, starts, seed, states=True)
     env = task.make_env()
     limit = getattr(env.spec, "max_episode_steps", None)  # None: no step limit
     env.close()
-    handed = [(i, int(np.argmax(ro.active[i] == k))) for i in range(n) if (ro.active[i] == k).any()]
+    handed = [(i, int(np.argmax(a == k))) for i, a in enumerate(ro.active) if (a == k).any()]
     if handed and ro.states[handed[0][0]][0] is None:
         raise RelayError("--replay needs the env's state (env.unwrapped.state) to start from")
     rng, again = np.random.default_rng(seed + 1), []
@@ -143,9 +145,7 @@ def main(argv=None) -> int:
                 raise RelayError(f"{name} wants a node of the graph (0-{len(graph) - 1}), got {k}")
         if args.sampled:
             graph = [dataclasses.replace(node, agent=Sampled(node.agent)) for node in graph]
-        r = failure_report(task, graph, args.seed + 7, args.episodes, args.start_node)
-        if args.replay is not None:
-            r["replay"] = replay_report(task, graph, args.seed + 7, args.episodes, args.replay, args.copies)
+        r = failure_report(task, graph, args.seed + 7, args.episodes, args.start_node, args.replay, args.copies)
     except RelayError as e:
         print(f"failures.py: error: {e}", file=sys.stderr)
         return 2
@@ -165,8 +165,9 @@ def main(argv=None) -> int:
             print(f"replay: node {rp['node']} took control in none of these episodes")
         for name, d in rp["groups"].items():
             print(f"replayed from where node {rp['node']} took control, {name} episodes ({d['episodes']}): the plain "
-                  f"replay repeats the outcome {100 * d['plain_replay_repeats']:.0f}%, its {rp['copies']} copies around "
-                  f"each state succeed {100 * d['copies_success']:.0f}%, {d['states_both_ways']} states both ways")
+                  f"replay repeats the outcome {100 * d['plain_replay_repeats']:.0f}%, its {rp['copies']} copies "
+                  f"around each state succeed {100 * d['copies_success']:.0f}%, {d['states_both_ways']} states "
+                  "both ways")
     if not args.v_bar and args.start_node is None and not args.sampled:
         (args.dir / "failures.json").write_text(json.dumps(r, indent=1))
         print(f"{args.dir / 'failures.json'} written")
