@@ -339,8 +339,8 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
                  on_update: Callable[[int], None] | None = None) -> None:
     """PPO on the last node under T_k and Eq. 4. Ours: its chain is checked from rho_k every node_eval_every updates
     in node k's physics (a MANUAL subtask's env options; done: two checks >= node_success), each
-    check refits V_parent (`refit_parent`), and the node keeps the policy of its last check if done, else of its best
-    (PPO runs peak and collapse), its parent as then."""
+    check refits V_parent (`refit_parent`), and a child keeps the policy of its last check if done, else of its best
+    (children peak, then exploit V_parent), its parent as then; a root keeps PPO's last update, as PolicySearch."""
     k, node, sch = len(graph) - 1, graph[-1], task.schedule
     p = None if node.parent is None else graph[node.parent]
     # the parent's own regression data, so that fitting it to hand-over states keeps its own rho
@@ -366,7 +366,7 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
         starts = task.sample_states(node.mu, node.sigma, sch.node_eval_episodes, eval_rng)
         ro = execute(task, graph, starts, seed + 2, start_node=k, env_kwargs=node.env_kwargs)  # in node k's physics
         rate = float(ro.success.mean())
-        last.update(rate=rate, update=info["update"], snap=(snapshot(node), snapshot(p) if p else None),
+        last.update(rate=rate, update=info["update"], snap=(snapshot(node), snapshot(p)) if p else None,
                     streak=last["streak"] + 1 if rate >= sch.node_success else 0)
         log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%")
         if rate > best["rate"]:
@@ -380,10 +380,9 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
         ppo.close()
     node.samples, node.done = ppo.samples, last["streak"] >= 2
     kept = last if node.done else best
-    if kept["snap"] is not None:  # keep-best: the policy of check `kept`, and its parent as that check saw it
+    if kept["snap"] is not None:  # keep-best, children only: the policy of check `kept`, and its parent as then
         restore(node, kept["snap"][0])
-        if p is not None:
-            restore(p, kept["snap"][1])
+        restore(p, kept["snap"][1])
         if kept is best and best["update"] != last["final"]:
             log(f"[{label}] not done; keeping the policy of update {best['update']} (chain success "
                 f"{100 * best['rate']:.1f}%; {100 * last['rate']:.1f}% at the last check)")

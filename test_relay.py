@@ -1566,10 +1566,11 @@ def test_cli_analyses_reject_bad_input_with_exit_code_2(capsys):
         assert code == 2 and message in err and "Traceback" not in err, err
 
 
-def test_a_node_that_spends_its_budget_keeps_its_best_evaluated_policy():
+def test_a_root_that_spends_its_budget_keeps_its_last_update_not_its_best_check():
+    """Alg. 1 line 5: the root is PolicySearch's policy; keep-best is for children (they peak, then exploit V)."""
     calls = {"n": 0}
 
-    def success(obs, failed):  # the first check's 2 episodes succeed, nothing after: the best is update 1
+    def success(obs, failed):  # the first check's 2 episodes succeed, nothing after: the best check is update 1
         calls["n"] += 1
         return calls["n"] <= 2
     task = small_task(success=success, node_eval_every=1, root_steps=384)  # 3 updates of 128
@@ -1578,10 +1579,10 @@ def test_a_node_that_spends_its_budget_keeps_its_best_evaluated_policy():
     on_update = lambda samples: snapshots.setdefault(samples, [p.detach().clone() for p in graph[0].agent.pi.parameters()])
     node = relay.train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None,
                             on_update=on_update)
-    assert node.samples == 384
-    for kept, now in zip(snapshots[128], node.agent.pi.parameters()):
-        torch.testing.assert_close(kept, now)  # the policy after update 1, not after update 3
-    assert any((a != b).any() for a, b in zip(snapshots[384], node.agent.pi.parameters()))
+    assert node.samples == 384 and not node.done
+    for last, now in zip(snapshots[384], node.agent.pi.parameters()):
+        torch.testing.assert_close(last, now)  # the policy after update 3, the last ...
+    assert any((a != b).any() for a, b in zip(snapshots[128], node.agent.pi.parameters()))  # ... not update 1's
 
 
 def test_a_node_is_done_after_two_checks_in_a_row_at_its_bar():
