@@ -653,7 +653,7 @@ class Walker2D(PlanarRobot):
     The 2-D biped of Gym/MuJoCo's Walker2d (paper Appendices B.3, B.4) rebuilt in pymunk: a
     torso and two legs of thigh, leg and foot capsules; hips, knees and ankles are hinges. The
     task is to move forward (+x) without falling, from a standing start with a backward push
-    (`options={"start": "pushed"}`, x_dot = -1.5 m/s) or lying on its back (`"supine"`).
+    (`options={"start": "pushed"}`, x_dot = -2.25 m/s) or lying on its back (`"supine"`).
 
     ## Action Space
     `Box(-1, 1, (6,), float32)`: right hip, knee, ankle, left hip, knee, ankle torque, x 100 N m.
@@ -689,7 +689,7 @@ class Walker2D(PlanarRobot):
 
     root_height = (0.8, 2.0)
     root_angle = 1.0
-    push_speed = -1.5  # a push the root (trained from standing) survives in at most half of its rollouts
+    push_speed = -2.25  # the least push (0.25 m/s steps) no root of seeds 0-9 survives alone in over half its rollouts
     links = _walker_links()
 
 
