@@ -3,8 +3,8 @@
 A hard motor skill is learned as a graph of small PPO policies: the root solves an easy version that
 starts near the goal; each next policy starts further away (Eq. 3 over its parent's value function)
 and is rewarded for reaching states that value function calls good, where control is handed over
-(Eq. 4). In this file's order: Task, Alg. 3, Eq. 3, Eq. 4, PolicySearch, Alg. 1, MANUAL, Alg. 2,
-execution; then checkpoints, the CLI and the tasks (Appendix B). Every V is in return units.
+(Eq. 4). In the paper's order: Task, graph (Sec. 3), Alg. 1, MANUAL, Eq. 3, Eq. 4, PolicySearch (3.1),
+Alg. 3 (3.2), execution (3.3), Alg. 2 (3.4); then checkpoints, the CLI, the tasks (Appendix B). V: return units.
 """
 from __future__ import annotations
 
@@ -158,34 +158,131 @@ def obs_z(node: Node, obs, xp=np):
     mean, var = (rms.mean.numpy(), rms.var.numpy()) if xp is np else (rms.mean, rms.var)
     return (obs - mean) / xp.sqrt(var + 1e-8)
 
-# ---- Alg. 3 ComputeThreshold, with the classifier an exhaustive 1-D split (a decision stump) ---
-def best_split(v: np.ndarray, good: np.ndarray) -> float:
-    """V-bar of best accuracy of "V > V-bar" for `good`, over every split; ties to the highest (conservative)."""
-    order = np.argsort(v, kind="stable")
-    v, y = np.asarray(v, float)[order], np.asarray(good, bool)[order]
-    M = len(v)
-    # split j: samples [0, j) predicted bad, [j, M) predicted good
-    correct = np.concatenate([[0], np.cumsum(~y)]) + y.sum() - np.concatenate([[0], np.cumsum(y)])  # (M + 1,)
-    valid = np.r_[True, v[1:] > v[:-1], True]  # equal neighbours cannot be separated
-    j = int(np.flatnonzero(valid & (correct == correct[valid].max()))[-1])
-    return float(np.nextafter(v[0], -np.inf) if j == 0 else v[-1] if j == M else (v[j - 1] + v[j]) / 2)
+# ---- Sec. 3.1, Alg. 1 LearnRelayNetworks; MANUAL mode (Sec. 4.2) -------------------------
+class Training:
+    """The graph Gamma so far, its run folder, seed, log and watcher (curve.watch(graph, samples): on_update)."""
 
-def compute_threshold(task: Task, graph: list[Node], k: int, seed: int) -> dict:
-    """Alg. 3 lines 3-13 for node k: M starts from 1.5 Sigma_k, rolled out (ours) under T_k, labelled by J_k."""
-    node, rng = graph[k], np.random.default_rng(seed)
-    starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.schedule.threshold_samples, rng)  # line 3
-    ro = rollout_node(task, graph, k, starts, seed)  # line 4
-    R = ro.discounted  # line 5: R_i = J(tau_i)
-    R_bar = R[~ro.failed].mean() if not ro.failed.all() else R.mean()  # line 6 (all failed: the mean of all)
-    return {"R_bar": float(R_bar), "good": R > R_bar, "starts": starts, "start_obs": ro.start_obs}  # lines 7-13
+    def __init__(self, task: Task, out: Path, seed: int, log, mode: str, curve, merge: bool | None, graph: list):
+        self.task, self.out, self.seed, self.log, self.mode, self.curve, self.merge, self.graph = \
+            task, out, seed, log, mode, curve, merge, graph
 
-def set_threshold(task: Task, node: Node, th: dict) -> None:
-    """Alg. 3 line 14 for V_k as it is now, on compute_threshold's labels `th`; also the zone and w."""
-    v = value(node, th["start_obs"])
-    node.v_bar = best_split(v, th["good"])
-    node.zone = th["starts"][v > node.v_bar]
-    node.w = appendix_d_w(v[th["good"]] if th["good"].any() else v, node.mu, task.mu_rho, task.difference)
-    node.alg3 = th
+    def watch(self):
+        return None if self.curve is None else self.curve.watch(self.graph, sum(n.samples for n in self.graph))
+
+    def finished(self, chain: int | None = None) -> int:
+        """Checkpoint the graph; with `chain`, the node just trained (Alg. 1 lines 7-8, 16-17: add node, edge)."""
+        if chain is not None:
+            self.graph[-1].chain = chain
+        save_graph(self.task, self.graph, self.out, self.seed, mode=self.mode, merge=self.merge)
+        return len(self.graph) - 1
+
+    def check(self, chain: list[int], name: str) -> float:
+        """Alg. 1 line 10: the success rate of the graph (the chain's entries) from the original rho."""
+        ev = evaluate(self.task, self.graph, self.seed + 100_000 + chain[-1], among=chain)
+        self.graph[chain[-1]].check = float(ev.success.mean())
+        self.finished()
+        self.log(f"{name} of {len(chain)} node(s): success from rho {100 * ev.success.mean():.0f}% (mean return "
+                 f"{ev.returns.mean():.1f})")
+        return self.graph[chain[-1]].check
+
+    def next_rho(self, k: int) -> np.ndarray:
+        """Alg. 1 line 12 (Alg. 2 line 14): mu of rho_{k+1} from Eq. 3, over node k's V."""
+        node, task = self.graph[k], self.task
+        mu, info = solve_eq3(task, node)
+        self.log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{len(self.graph)} = {np.round(mu, 3).tolist()}  V_{k} = "
+                 f"{info['v']:.1f} (V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}"
+                 + f" (re-solved inside the trust region, {TRUST_Z:g} std)" * info["trust_resolved"])
+        return mu
+
+def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = False, max_nodes: int | None = None,
+                         log=print, mode: str | None = None, curve=None, chains: int | None = None,
+                         merge: bool = True) -> list[Node]:
+    """Alg. 1 (mode "auto"), MANUAL, or with `chains` Alg. 2 (merge=False: Gamma'), checkpointing every finished
+    node in `out` (and resuming from there). `max_nodes`: per chain."""
+    mode = mode or task.mode
+    if mode not in ("auto", "manual"):
+        raise RelayError(f"mode must be 'auto' or 'manual', got {mode!r}")
+    if mode == "manual" and not task.subtasks:
+        raise RelayError(f"task {task.name!r} lists no subtasks, so it has no MANUAL mode")
+    if chains is not None and mode == "manual":
+        raise RelayError("--chains is Alg. 2 over Eq. 3's chains; MANUAL mode lists its own subtasks")
+    if chains is not None and chains > len(task.alg2.roots):
+        raise RelayError(f"--chains {chains}: task {task.name!r} has {len(task.alg2.roots)} chain root(s) (Alg2.roots)")
+    src = out / "trained" if (out / "trained" / "graph.json").exists() else out  # `hand_out`'s: every trained node
+    graph = load_graph(task, src, seed, mode=mode) if resume and (src / "graph.json").exists() else []
+    if graph and chains is not None and json.loads((out / "graph.json").read_text()).get("merge", True) != merge:
+        raise RelayError(f"{out} was trained {'without' if merge else 'with'} merging; resume it the same way")
+    if resume:
+        log(f"resuming from {len(graph)} finished node(s) in {out}")
+    run = Training(task, out, seed, log, mode, curve, merge if chains is not None else None, graph)
+    threads, _ = torch.get_num_threads(), torch.set_num_threads(1)  # small policies: as fast as 2 (benchmark/)
+    try:
+        if mode == "manual":
+            return learn_manual(run, min(max_nodes or len(task.subtasks), len(task.subtasks)))
+        if chains is not None:
+            return learn_multi_relay_networks(run, chains, max_nodes or task.schedule.max_nodes)
+        return alg1(run, max_nodes or task.schedule.max_nodes)
+    finally:
+        torch.set_num_threads(threads)  # the caller's setting back
+
+def alg1(run: Training, max_nodes: int) -> list[Node]:
+    """Alg. 1 LearnRelayNetworks, from the nodes `run` already has (resume); `hand_out` picks what it returns."""
+    task, graph, log = run.task, run.graph, run.log
+    if not graph:  # lines 2-8: PolicySearch from rho_0 under T_0, ComputeThreshold, add N_0 and its edge
+        shutil.rmtree(run.out / "best", ignore_errors=True)  # not an earlier run's
+        train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, node_seed(run.seed, 0), log, on_update=run.watch())
+        run.finished(0)
+    while True:  # line 10
+        k, rate = len(graph) - 1, run.check(list(range(len(graph))), "graph")
+        if not (run.out / "best" / "graph.json").exists() or rate > load_graph(task, run.out / "best")[-1].check:
+            save_graph(task, graph, run.out / "best", run.seed)  # as checked: node k + 1 will refit V_k (refit_parent)
+        if rate >= task.schedule.success_target or k + 1 >= max_nodes:
+            return hand_out(run)  # "while pi_k does not succeed from rho"
+        mu = run.next_rho(k)  # line 12: rho_{k+1} = N(Eq. 3's answer, sigma_node^2)
+        # lines 11, 13-17: T_{k+1}, PolicySearch on Eq. 4, ComputeThreshold, add N_{k+1} and its edge to N_k
+        train_node(task, graph, mu, task.sigma_node, k, node_seed(run.seed, len(graph)), log, on_update=run.watch())
+        run.finished(0)
+
+def hand_out(run: Training) -> list[Node]:
+    """Ours: the graph of Alg. 1's best line-10 check as it was then, if later nodes lowered it (all in out/trained)."""
+    best, trained = load_graph(run.task, run.out / "best"), run.out / "trained"
+    shutil.rmtree(trained, ignore_errors=True)
+    if best[-1].check > run.graph[-1].check:
+        run.log(f"handing out the graph of the best check: {len(best)} of {len(run.graph)} nodes (all in {trained})")
+        save_graph(run.task, run.graph, trained, run.seed)  # first: a resume goes on from every trained node
+        n, run.graph[:] = len(run.graph), best
+        run.finished()
+        for k in range(len(best), n):
+            (run.out / f"node_{k}.pt").unlink(missing_ok=True)
+    return run.graph
+
+def learn_manual(run: Training, max_nodes: int) -> list[Node]:
+    """MANUAL (paper, Sec. 4.2): Alg. 1's loop with node k's rho_k, parent and env from subtasks[k]."""
+    task, graph = run.task, run.graph
+    while not graph or not (run.check(list(range(len(graph))), "graph") >= task.schedule.success_target  # line 10
+                            or len(graph) >= max_nodes):
+        k, st, seed = len(graph), task.subtasks[len(graph)], node_seed(run.seed, len(graph))
+        mu, sigma = (st.mu, st.sigma) if st.mu is not None else zone_exits(task, graph, st, seed, run.log)
+        run.log(f"MANUAL subtask {k}: mu_rho_{k} = {np.round(mu, 3).tolist()}, parent {st.parent}, env {st.env_kwargs}")
+        train_node(task, graph, mu, sigma, st.parent, seed, run.log, env_kwargs=st.env_kwargs, on_update=run.watch())
+        run.finished(0)
+    return graph
+
+def zone_exits(task: Task, graph: list[Node], st: Subtask, seed: int, log=print) -> tuple[np.ndarray, np.ndarray]:
+    """Ours, for mu None: N(mean, max(std, st.sigma)^2) of the first states outside the parent's zone in 2M rollouts
+    of it alone from rho under st's env options (the humanoid's node 1 corrects where node 0 deviates, Sec. 4.1)."""
+    if st.parent is None:
+        raise RelayError("a MANUAL subtask without mu needs a parent: its rho is where the parent leaves its zone")
+    p, n = graph[st.parent], 2 * task.schedule.threshold_samples
+    starts = task.sample_states(task.mu_rho, task.sigma_rho, n, np.random.default_rng(seed))
+    ro = execute(task, [dataclasses.replace(p, parent=None)], starts, seed, 0, st.env_kwargs, states=True)
+    exits = [s[1 + np.argmax(~z)] for o, s in zip(ro.obs, ro.states) if not (z := in_zone(task, p, o[1:])[0]).all()]
+    if not exits or exits[0] is None:
+        raise RelayError(f"node {st.parent} never left its zone from rho" if not exits else
+                         "a MANUAL subtask without mu needs the env's physical state: env.unwrapped.state")
+    log(f"MANUAL subtask {len(graph)}: rho from node {st.parent}'s first zone exits in {len(exits)} of {n} rollouts")
+    exits, lo, hi = np.array(exits, float), task.state_low, task.state_high
+    return np.clip(exits.mean(0), lo, hi), np.where(lo == hi, 0.0, np.maximum(exits.std(0), st.sigma))  # x fixed
 
 # ---- Eq. 3: mu_rho_k = argmin_s V_{k-1}(s) + w ||s - mu_rho||^2  s.t. V_{k-1}(s) >= V-bar, C(s) >= 0 ---
 def appendix_d_w(v_good: np.ndarray, mu_k: np.ndarray, mu_rho: np.ndarray, difference=np.subtract) -> float:
@@ -206,7 +303,7 @@ def with_grad(fn: Callable[[torch.Tensor], torch.Tensor]) -> Callable:
 def next_mu_rho(V: Callable[[torch.Tensor], torch.Tensor], v_bar: float, x0: np.ndarray, mu_rho: np.ndarray,
                 w: float, constraint: Callable | None = None, bounds=None,
                 difference: Callable | None = None) -> tuple[np.ndarray, dict]:
-    """Eq. 3 by SLSQP, local, so from each start x0 (n, d), keeping the feasible answer of lowest objective
+    """Eq. 3 by SLSQP, local, so from each start x0 (n, d), keeping the least violating answer of lowest objective
     (scaled by 1 / (|V-bar| + 1)). V: (d,) -> scalar tensor; constraint: (d,) -> (m,), >= 0 valid."""
     scale, mu_t = abs(v_bar) + 1.0, torch.as_tensor(mu_rho, dtype=torch.float64)
     difference = difference or (lambda a, b, xp: a - b)
@@ -421,182 +518,36 @@ def handover_targets(task: Task, graph: list[Node], k: int, ro: Rollouts) -> tup
         Y.append(returns_to_go(rew[t:end], tail, gamma))
     return np.concatenate(X), np.concatenate(Y)
 
-# ---- Alg. 1 LearnRelayNetworks, and MANUAL mode ----------------------------------------
-class Training:
-    """The graph Gamma so far, its run folder, seed, log and watcher (curve.watch(graph, samples): on_update)."""
+# ---- Sec. 3.2, Alg. 3 ComputeThreshold, with the classifier an exhaustive 1-D split (a decision stump) ---
+def best_split(v: np.ndarray, good: np.ndarray) -> float:
+    """V-bar of best accuracy of "V > V-bar" for `good`, over every split; ties to the highest (conservative)."""
+    order = np.argsort(v, kind="stable")
+    v, y = np.asarray(v, float)[order], np.asarray(good, bool)[order]
+    M = len(v)
+    # split j: samples [0, j) predicted bad, [j, M) predicted good
+    correct = np.concatenate([[0], np.cumsum(~y)]) + y.sum() - np.concatenate([[0], np.cumsum(y)])  # (M + 1,)
+    valid = np.r_[True, v[1:] > v[:-1], True]  # equal neighbours cannot be separated
+    j = int(np.flatnonzero(valid & (correct == correct[valid].max()))[-1])
+    return float(np.nextafter(v[0], -np.inf) if j == 0 else v[-1] if j == M else (v[j - 1] + v[j]) / 2)
 
-    def __init__(self, task: Task, out: Path, seed: int, log, mode: str, curve, merge: bool | None, graph: list):
-        self.task, self.out, self.seed, self.log, self.mode, self.curve, self.merge, self.graph = \
-            task, out, seed, log, mode, curve, merge, graph
+def compute_threshold(task: Task, graph: list[Node], k: int, seed: int) -> dict:
+    """Alg. 3 lines 3-13 for node k: M starts from 1.5 Sigma_k, rolled out (ours) under T_k, labelled by J_k."""
+    node, rng = graph[k], np.random.default_rng(seed)
+    starts = task.sample_states(node.mu, math.sqrt(1.5) * node.sigma, task.schedule.threshold_samples, rng)  # line 3
+    ro = rollout_node(task, graph, k, starts, seed)  # line 4
+    R = ro.discounted  # line 5: R_i = J(tau_i)
+    R_bar = R[~ro.failed].mean() if not ro.failed.all() else R.mean()  # line 6 (all failed: the mean of all)
+    return {"R_bar": float(R_bar), "good": R > R_bar, "starts": starts, "start_obs": ro.start_obs}  # lines 7-13
 
-    def watch(self):
-        return None if self.curve is None else self.curve.watch(self.graph, sum(n.samples for n in self.graph))
+def set_threshold(task: Task, node: Node, th: dict) -> None:
+    """Alg. 3 line 14 for V_k as it is now, on compute_threshold's labels `th`; also the zone and w."""
+    v = value(node, th["start_obs"])
+    node.v_bar = best_split(v, th["good"])
+    node.zone = th["starts"][v > node.v_bar]
+    node.w = appendix_d_w(v[th["good"]] if th["good"].any() else v, node.mu, task.mu_rho, task.difference)
+    node.alg3 = th
 
-    def finished(self, chain: int | None = None) -> int:
-        """Checkpoint the graph; with `chain`, the node just trained (Alg. 1 lines 7-8, 16-17: add node, edge)."""
-        if chain is not None:
-            self.graph[-1].chain = chain
-        save_graph(self.task, self.graph, self.out, self.seed, mode=self.mode, merge=self.merge)
-        return len(self.graph) - 1
-
-    def check(self, chain: list[int], name: str) -> float:
-        """Alg. 1 line 10: the success rate of the graph (the chain's entries) from the original rho."""
-        ev = evaluate(self.task, self.graph, self.seed + 100_000 + chain[-1], among=chain)
-        self.graph[chain[-1]].check = float(ev.success.mean())
-        self.finished()
-        self.log(f"{name} of {len(chain)} node(s): success from rho {100 * ev.success.mean():.0f}% (mean return "
-                 f"{ev.returns.mean():.1f})")
-        return self.graph[chain[-1]].check
-
-    def next_rho(self, k: int) -> np.ndarray:
-        """Alg. 1 line 12 (Alg. 2 line 14): mu of rho_{k+1} from Eq. 3, over node k's V."""
-        node, task = self.graph[k], self.task
-        mu, info = solve_eq3(task, node)
-        self.log(f"Eq. 3 (w = {node.w:.3g}): mu_rho_{len(self.graph)} = {np.round(mu, 3).tolist()}  V_{k} = "
-                 f"{info['v']:.1f} (V-bar {node.v_bar:.1f}), SLSQP from {info['starts']} starts: {info['message']}"
-                 + f" (re-solved inside the trust region, {TRUST_Z:g} std)" * info["trust_resolved"])
-        return mu
-
-def learn_relay_networks(task: Task, out: Path, seed: int = 0, resume: bool = False, max_nodes: int | None = None,
-                         log=print, mode: str | None = None, curve=None, chains: int | None = None,
-                         merge: bool = True) -> list[Node]:
-    """Alg. 1 (mode "auto"), MANUAL, or with `chains` Alg. 2 (merge=False: Gamma'), checkpointing every finished
-    node in `out` (and resuming from there). `max_nodes`: per chain."""
-    mode = mode or task.mode
-    if mode not in ("auto", "manual"):
-        raise RelayError(f"mode must be 'auto' or 'manual', got {mode!r}")
-    if mode == "manual" and not task.subtasks:
-        raise RelayError(f"task {task.name!r} lists no subtasks, so it has no MANUAL mode")
-    if chains is not None and mode == "manual":
-        raise RelayError("--chains is Alg. 2 over Eq. 3's chains; MANUAL mode lists its own subtasks")
-    if chains is not None and chains > len(task.alg2.roots):
-        raise RelayError(f"--chains {chains}: task {task.name!r} has {len(task.alg2.roots)} chain root(s) (Alg2.roots)")
-    src = out / "trained" if (out / "trained" / "graph.json").exists() else out  # `hand_out`'s: every trained node
-    graph = load_graph(task, src, seed, mode=mode) if resume and (src / "graph.json").exists() else []
-    if graph and chains is not None and json.loads((out / "graph.json").read_text()).get("merge", True) != merge:
-        raise RelayError(f"{out} was trained {'without' if merge else 'with'} merging; resume it the same way")
-    if resume:
-        log(f"resuming from {len(graph)} finished node(s) in {out}")
-    run = Training(task, out, seed, log, mode, curve, merge if chains is not None else None, graph)
-    threads, _ = torch.get_num_threads(), torch.set_num_threads(1)  # small policies: as fast as 2 (benchmark/)
-    try:
-        if mode == "manual":
-            return learn_manual(run, min(max_nodes or len(task.subtasks), len(task.subtasks)))
-        if chains is not None:
-            return learn_multi_relay_networks(run, chains, max_nodes or task.schedule.max_nodes)
-        return alg1(run, max_nodes or task.schedule.max_nodes)
-    finally:
-        torch.set_num_threads(threads)  # the caller's setting back
-
-def alg1(run: Training, max_nodes: int) -> list[Node]:
-    """Alg. 1 LearnRelayNetworks, from the nodes `run` already has (resume); `hand_out` picks what it returns."""
-    task, graph, log = run.task, run.graph, run.log
-    if not graph:  # lines 2-8: PolicySearch from rho_0 under T_0, ComputeThreshold, add N_0 and its edge
-        shutil.rmtree(run.out / "best", ignore_errors=True)  # not an earlier run's
-        train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, node_seed(run.seed, 0), log, on_update=run.watch())
-        run.finished(0)
-    while True:  # line 10
-        k, rate = len(graph) - 1, run.check(list(range(len(graph))), "graph")
-        if not (run.out / "best" / "graph.json").exists() or rate > load_graph(task, run.out / "best")[-1].check:
-            save_graph(task, graph, run.out / "best", run.seed)  # as checked: node k + 1 will refit V_k (refit_parent)
-        if rate >= task.schedule.success_target or k + 1 >= max_nodes:
-            return hand_out(run)  # "while pi_k does not succeed from rho"
-        mu = run.next_rho(k)  # line 12: rho_{k+1} = N(Eq. 3's answer, sigma_node^2)
-        # lines 11, 13-17: T_{k+1}, PolicySearch on Eq. 4, ComputeThreshold, add N_{k+1} and its edge to N_k
-        train_node(task, graph, mu, task.sigma_node, k, node_seed(run.seed, len(graph)), log, on_update=run.watch())
-        run.finished(0)
-
-def hand_out(run: Training) -> list[Node]:
-    """Ours: the graph of Alg. 1's best line-10 check as it was then, if later nodes lowered it (all in out/trained)."""
-    best, trained = load_graph(run.task, run.out / "best"), run.out / "trained"
-    shutil.rmtree(trained, ignore_errors=True)
-    if best[-1].check > run.graph[-1].check:
-        run.log(f"handing out the graph of the best check: {len(best)} of {len(run.graph)} nodes (all in {trained})")
-        save_graph(run.task, run.graph, trained, run.seed)  # first: a resume goes on from every trained node
-        n, run.graph[:] = len(run.graph), best
-        run.finished()
-        for k in range(len(best), n):
-            (run.out / f"node_{k}.pt").unlink(missing_ok=True)
-    return run.graph
-
-def learn_manual(run: Training, max_nodes: int) -> list[Node]:
-    """MANUAL (paper, Sec. 4.2): Alg. 1's loop with node k's rho_k, parent and env from subtasks[k]."""
-    task, graph = run.task, run.graph
-    while not graph or not (run.check(list(range(len(graph))), "graph") >= task.schedule.success_target  # line 10
-                            or len(graph) >= max_nodes):
-        k, st, seed = len(graph), task.subtasks[len(graph)], node_seed(run.seed, len(graph))
-        mu, sigma = (st.mu, st.sigma) if st.mu is not None else zone_exits(task, graph, st, seed, run.log)
-        run.log(f"MANUAL subtask {k}: mu_rho_{k} = {np.round(mu, 3).tolist()}, parent {st.parent}, env {st.env_kwargs}")
-        train_node(task, graph, mu, sigma, st.parent, seed, run.log, env_kwargs=st.env_kwargs, on_update=run.watch())
-        run.finished(0)
-    return graph
-
-def zone_exits(task: Task, graph: list[Node], st: Subtask, seed: int, log=print) -> tuple[np.ndarray, np.ndarray]:
-    """Ours, for mu None: N(mean, max(std, st.sigma)^2) of the first states outside the parent's zone in 2M rollouts
-    of it alone from rho under st's env options (the humanoid's node 1 corrects where node 0 deviates, Sec. 5)."""
-    if st.parent is None:
-        raise RelayError("a MANUAL subtask without mu needs a parent: its rho is where the parent leaves its zone")
-    p, n = graph[st.parent], 2 * task.schedule.threshold_samples
-    starts = task.sample_states(task.mu_rho, task.sigma_rho, n, np.random.default_rng(seed))
-    ro = execute(task, [dataclasses.replace(p, parent=None)], starts, seed, 0, st.env_kwargs, states=True)
-    exits = [s[1 + np.argmax(~z)] for o, s in zip(ro.obs, ro.states) if not (z := in_zone(task, p, o[1:])[0]).all()]
-    if not exits or exits[0] is None:
-        raise RelayError(f"node {st.parent} never left its zone from rho" if not exits else
-                         "a MANUAL subtask without mu needs the env's physical state: env.unwrapped.state")
-    log(f"MANUAL subtask {len(graph)}: rho from node {st.parent}'s first zone exits in {len(exits)} of {n} rollouts")
-    exits, lo, hi = np.array(exits, float), task.state_low, task.state_high
-    return np.clip(exits.mean(0), lo, hi), np.where(lo == hi, 0.0, np.maximum(exits.std(0), st.sigma))  # x fixed
-
-# ---- Alg. 2 LearnMultiRelayNetworks (Appendix A): chains, merged when D_KL < epsilon ---
-def learn_multi_relay_networks(run: Training, chains: int, max_nodes: int) -> list[Node]:
-    """Alg. 2: chain i grown by Alg. 1 from task.alg2.roots[i]; where Eq. 3 proposes a rho_{k+1} within
-    D_KL < epsilon of a node N~ of an earlier chain (and run.merge), a policy from rho_N~ relaying to N_k
-    is trained instead: a second edge of N~, which ends chain i."""
-    task, graph, log, eps = run.task, run.graph, run.log, run.task.alg2.merge_epsilon
-    for i, (mu0, sigma0) in enumerate(task.alg2.roots[:chains]):  # line 4
-        chain = [j for j, n in enumerate(graph) if n.chain == i]
-        if not chain:  # lines 5-10: the chain's root from its rho_0
-            train_node(task, graph, mu0, sigma0, None, node_seed(run.seed, len(graph)), log,
-                       label=f"chain {i} node {len(graph)}", on_update=run.watch())
-            chain.append(run.finished(i))
-        while graph[chain[-1]].edge_of is None:  # a merge ends the chain (line 20's break)
-            k = chain[-1]
-            if run.check(chain, f"chain {i}") >= task.schedule.success_target or len(chain) >= max_nodes:
-                break  # line 12
-            mu = run.next_rho(k)  # line 14
-            near = nearest_node(task, graph, mu, task.sigma_node, i)  # line 16
-            if near is not None:
-                log(f"Alg. 2: nearest earlier-chain node {near[0]}, D_KL(rho_{near[0]} || rho_{len(graph)}) = "
-                    f"{near[1]:.3f} (epsilon {eps:g}" + ("" if run.merge else ", merging off") + ")")
-            j = near[0] if run.merge and near is not None and near[1] < eps else None
-            # lines 17-20: from N~'s rho, relaying to N_k (a second edge of N~); else lines 13, 15, 22-25 as Alg. 1's
-            train_node(task, graph, mu if j is None else graph[j].mu, task.sigma_node if j is None else graph[j].sigma,
-                       k, node_seed(run.seed, len(graph)), log, on_update=run.watch(),
-                       label=f"chain {i} node {len(graph)}" if j is None else f"chain {i} merge edge {j}->{k}")
-            if j is not None:
-                graph[-1].edge_of = j
-                log(f"Alg. 2: chain {i} merged into node {j} (node {j} now hands over to {graph[j].parent} or {k})")
-            chain.append(run.finished(i))
-    return graph
-
-def kl_gaussians(task: Task, mu0: np.ndarray, sigma0: np.ndarray, mu1: np.ndarray, sigma1: np.ndarray) -> float:
-    """D_KL(N(mu0, diag sigma0^2) || N(mu1, diag sigma1^2)) = 1/2 sum_i [ (sigma0_i / sigma1_i)^2 + (mu0_i - mu1_i)^2
-    / sigma1_i^2 - 1 - ln (sigma0_i / sigma1_i)^2 ], angles wrapped; epsilon 0.5: means < 1 std apart (equal sigmas)."""
-    d = task.difference(np.asarray(mu0, float), np.asarray(mu1, float))
-    s0, s1 = np.asarray(sigma0, float), np.asarray(sigma1, float)
-    fixed = (s0 == 0) & (s1 == 0)  # no spread in either (the robots' x and y): left out, else 0/0
-    if np.any((s0 == 0) != (s1 == 0)):
-        return math.inf  # a point mass against a spread
-    d, r = d[~fixed], (s0[~fixed] / s1[~fixed]) ** 2
-    return 0.5 * float(np.sum(r + d ** 2 / s1[~fixed] ** 2 - 1.0 - np.log(r)))
-
-def nearest_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray, chain: int):
-    """Alg. 2 line 16: (index, D_KL) of the earlier chains' node (the set D) nearest N(mu, sigma^2), or None."""
-    nodes = [j for j, n in enumerate(graph) if n.chain < chain and n.edge_of is None]
-    kl = [kl_gaussians(task, graph[j].mu, graph[j].sigma, mu, sigma) for j in nodes]
-    return (nodes[int(np.argmin(kl))], float(min(kl))) if nodes else None
-
-# ---- Applying relay networks: batched rollouts, one env per episode, one torch call per node ---
+# ---- Sec. 3.3, applying relay networks: batched rollouts, one env per episode, one torch call per node ---
 @dataclass
 class Rollouts:
     returns: np.ndarray  # (B,) undiscounted sum of env rewards
@@ -732,6 +683,55 @@ def _switch(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray, 
     elif task.switching == "max":
         active = np.argmax(np.where(allowed[:, None], np.stack([value(n, obs) for n in graph]), -np.inf), axis=0)
     return active
+
+# ---- Sec. 3.4, Alg. 2 LearnMultiRelayNetworks (Appendix A): chains, merged when D_KL < epsilon ---
+def learn_multi_relay_networks(run: Training, chains: int, max_nodes: int) -> list[Node]:
+    """Alg. 2: chain i grown by Alg. 1 from task.alg2.roots[i]; where Eq. 3 proposes a rho_{k+1} within
+    D_KL < epsilon of a node N~ of an earlier chain (and run.merge), a policy from rho_N~ relaying to N_k
+    is trained instead: a second edge of N~, which ends chain i."""
+    task, graph, log, eps = run.task, run.graph, run.log, run.task.alg2.merge_epsilon
+    for i, (mu0, sigma0) in enumerate(task.alg2.roots[:chains]):  # line 4
+        chain = [j for j, n in enumerate(graph) if n.chain == i]
+        if not chain:  # lines 5-10: the chain's root from its rho_0
+            train_node(task, graph, mu0, sigma0, None, node_seed(run.seed, len(graph)), log,
+                       label=f"chain {i} node {len(graph)}", on_update=run.watch())
+            chain.append(run.finished(i))
+        while graph[chain[-1]].edge_of is None:  # a merge ends the chain (line 20's break)
+            k = chain[-1]
+            if run.check(chain, f"chain {i}") >= task.schedule.success_target or len(chain) >= max_nodes:
+                break  # line 12
+            mu = run.next_rho(k)  # line 14
+            near = nearest_node(task, graph, mu, task.sigma_node, i)  # line 16
+            if near is not None:
+                log(f"Alg. 2: nearest earlier-chain node {near[0]}, D_KL(rho_{near[0]} || rho_{len(graph)}) = "
+                    f"{near[1]:.3f} (epsilon {eps:g}" + ("" if run.merge else ", merging off") + ")")
+            j = near[0] if run.merge and near is not None and near[1] < eps else None
+            # lines 17-20: from N~'s rho, relaying to N_k (a second edge of N~); else lines 13, 15, 22-25 as Alg. 1's
+            train_node(task, graph, mu if j is None else graph[j].mu, task.sigma_node if j is None else graph[j].sigma,
+                       k, node_seed(run.seed, len(graph)), log, on_update=run.watch(),
+                       label=f"chain {i} node {len(graph)}" if j is None else f"chain {i} merge edge {j}->{k}")
+            if j is not None:
+                graph[-1].edge_of = j
+                log(f"Alg. 2: chain {i} merged into node {j} (node {j} now hands over to {graph[j].parent} or {k})")
+            chain.append(run.finished(i))
+    return graph
+
+def kl_gaussians(task: Task, mu0: np.ndarray, sigma0: np.ndarray, mu1: np.ndarray, sigma1: np.ndarray) -> float:
+    """D_KL(N(mu0, diag sigma0^2) || N(mu1, diag sigma1^2)) = 1/2 sum_i [ (sigma0_i / sigma1_i)^2 + (mu0_i - mu1_i)^2
+    / sigma1_i^2 - 1 - ln (sigma0_i / sigma1_i)^2 ], angles wrapped; epsilon 0.5: means < 1 std apart (equal sigmas)."""
+    d = task.difference(np.asarray(mu0, float), np.asarray(mu1, float))
+    s0, s1 = np.asarray(sigma0, float), np.asarray(sigma1, float)
+    fixed = (s0 == 0) & (s1 == 0)  # no spread in either (the robots' x and y): left out, else 0/0
+    if np.any((s0 == 0) != (s1 == 0)):
+        return math.inf  # a point mass against a spread
+    d, r = d[~fixed], (s0[~fixed] / s1[~fixed]) ** 2
+    return 0.5 * float(np.sum(r + d ** 2 / s1[~fixed] ** 2 - 1.0 - np.log(r)))
+
+def nearest_node(task: Task, graph: list[Node], mu: np.ndarray, sigma: np.ndarray, chain: int):
+    """Alg. 2 line 16: (index, D_KL) of the earlier chains' node (the set D) nearest N(mu, sigma^2), or None."""
+    nodes = [j for j, n in enumerate(graph) if n.chain < chain and n.edge_of is None]
+    kl = [kl_gaussians(task, graph[j].mu, graph[j].sigma, mu, sigma) for j in nodes]
+    return (nodes[int(np.argmin(kl))], float(min(kl))) if nodes else None
 
 # ---- Checkpoints: graph.json (nodes, edges, thresholds) + node_k.pt (pi_k, V_k) --------
 ARRAYS = {"mu": float, "sigma": float, "zone": float, "starts": float, "start_obs": np.float32, "good": bool}
