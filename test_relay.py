@@ -2039,6 +2039,15 @@ def test_the_readme_states_the_node_bars_the_tasks_use():
     assert "the robots 0.8" in bullet and "walker-push 0.9" in bullet and "walker-push 1.5M" in bullet
 
 
+def test_the_readme_counts_the_task_fields_and_names_each_optional_one():
+    text = (HERE / "README.md").read_text()
+    optional = text[text.index("Optional ("):].split("\n\n")[0]
+    assert f"Optional ({len(dataclasses.fields(relay.Task))} fields in all, `relay.Task`)" in optional
+    for name in ("constraint", "root_termination", "valid_state", "alpha", "subtasks", "switching", "schedule",
+                 "alg2", "measures"):
+        assert f"`{name}" in optional and name in relay.Task.__dataclass_fields__
+
+
 @pytest.mark.parametrize("name", sorted(relay.TASKS))
 def test_every_tasks_value_looks_at_least_two_seconds_ahead(name):
     # V_k decides hand-overs (Eq. 4, execution); it sees ~1 / (1 - gamma) steps ahead. A robot that
