@@ -1,7 +1,7 @@
 """Where a trained graph fails: its rollouts from rho, split by outcome, with the hand-overs.
 
     python experiments/failures.py TASK DIR [--seed N] [--episodes N] [--v-bar K=V ...] [--start-node K]
-                                            [--replay K [--copies N]] [--sampled]
+                                            [--own-rho] [--replay K [--copies N]] [--sampled]
 
 For the graph saved in DIR (relay.py's run folder), the same fresh starts from the original rho
 as `relay.py --evaluate DIR` (seed N + 7). It prints which node was in control at each failed
@@ -16,8 +16,10 @@ of the node of highest V (the paper's rule; hand-overs to parents as always): wh
 chain does from rho. --replay K runs node K's chain again from the state where node K took control
 in each episode, and from --copies N more drawn around it with rho's std (`replay_report`): a handed
 state from which some copies succeed and others fail has an outcome that no V_K can predict.
+--own-rho (with --start-node K) draws the starts from node K's own rho_K, as its checks in training do: how
+well the policy that node K kept does there, on more rollouts than a check has.
 --sampled draws every action from its policy's Gaussian, as PPO trained it, instead of taking the mean
-(relay.execute's rule). Writes DIR/failures.json (without --v-bar, --start-node and --sampled).
+(relay.execute's rule). Writes DIR/failures.json (without --v-bar, --start-node, --own-rho and --sampled).
 """
 import dataclasses
 import json
@@ -126,6 +128,7 @@ def main(argv=None) -> int:
     p.add_argument("--start-node", type=int, metavar="K", help="start every rollout at node K (default: highest V)")
     p.add_argument("--replay", type=int, metavar="K", help="replay node K's chain from the states it took control in")
     p.add_argument("--copies", type=relay._count("--copies"), default=8, help="--replay: copies around each state")
+    p.add_argument("--own-rho", action="store_true", help="with --start-node K: starts from node K's rho_K, not rho")
     p.add_argument("--sampled", action="store_true", help="actions drawn from each policy's Gaussian, not its mean")
     args = p.parse_args(argv)
     try:
@@ -143,13 +146,17 @@ def main(argv=None) -> int:
         for name, k in (("--start-node", args.start_node), ("--replay", args.replay)):
             if k is not None and not 0 <= k < len(graph):
                 raise RelayError(f"{name} wants a node of the graph (0-{len(graph) - 1}), got {k}")
+        if args.own_rho and args.start_node is None:
+            raise RelayError("--own-rho draws the starts from node K's rho_K: give --start-node K")
+        if args.own_rho:
+            task = dataclasses.replace(task, mu_rho=graph[args.start_node].mu, sigma_rho=graph[args.start_node].sigma)
         if args.sampled:
             graph = [dataclasses.replace(node, agent=Sampled(node.agent)) for node in graph]
         r = failure_report(task, graph, args.seed + 7, args.episodes, args.start_node, args.replay, args.copies)
     except RelayError as e:
         print(f"failures.py: error: {e}", file=sys.stderr)
         return 2
-    print(f"success from rho {100 * r['success_rate']:.0f}% over {r['episodes']} rollouts; failed episodes ended "
+    print(f"success from {'rho_%d' % args.start_node if args.own_rho else 'rho'} {100 * r['success_rate']:.0f}% over {r['episodes']} rollouts; failed episodes ended "
           "under " + ", ".join(f"node {k} {c}x" for k, c in enumerate(r["failed_under"]) if c) + "; in control "
           "after the first hand-overs: " + ", ".join(f"node {k} {c}x" for k, c in enumerate(r["first_in_control"]) if c)
           + "; outcomes: " + ", ".join(f"{o} {c}" for o, c in r["outcomes"].items()))
@@ -168,7 +175,7 @@ def main(argv=None) -> int:
                   f"replay repeats the outcome {100 * d['plain_replay_repeats']:.0f}%, its {rp['copies']} copies "
                   f"around each state succeed {100 * d['copies_success']:.0f}%, {d['states_both_ways']} states "
                   "both ways")
-    if not args.v_bar and args.start_node is None and not args.sampled:
+    if not args.v_bar and args.start_node is None and not args.sampled:  # --own-rho needs --start-node
         (args.dir / "failures.json").write_text(json.dumps(r, indent=1))
         print(f"{args.dir / 'failures.json'} written")
     return 0
