@@ -146,9 +146,9 @@ def main(argv=None) -> int:
         for name, k in (("--start-node", args.start_node), ("--replay", args.replay)):
             if k is not None and not 0 <= k < len(graph):
                 raise RelayError(f"{name} wants a node of the graph (0-{len(graph) - 1}), got {k}")
-        if args.own_rho and args.start_node is None:
-            raise RelayError("--own-rho draws the starts from node K's rho_K: give --start-node K")
-        if args.own_rho:
+        if args.own_rho:  # node K's rho_K in place of rho
+            if args.start_node is None:
+                raise RelayError("--own-rho draws the starts from node K's rho_K: give --start-node K")
             task = dataclasses.replace(task, mu_rho=graph[args.start_node].mu, sigma_rho=graph[args.start_node].sigma)
         if args.sampled:
             graph = [dataclasses.replace(node, agent=Sampled(node.agent)) for node in graph]
@@ -156,7 +156,8 @@ def main(argv=None) -> int:
     except RelayError as e:
         print(f"failures.py: error: {e}", file=sys.stderr)
         return 2
-    print(f"success from {'rho_%d' % args.start_node if args.own_rho else 'rho'} {100 * r['success_rate']:.0f}% over {r['episodes']} rollouts; failed episodes ended "
+    rho = f"rho_{args.start_node}" if args.own_rho else "rho"
+    print(f"success from {rho} {100 * r['success_rate']:.0f}% over {r['episodes']} rollouts; failed episodes ended "
           "under " + ", ".join(f"node {k} {c}x" for k, c in enumerate(r["failed_under"]) if c) + "; in control "
           "after the first hand-overs: " + ", ".join(f"node {k} {c}x" for k, c in enumerate(r["first_in_control"]) if c)
           + "; outcomes: " + ", ".join(f"{o} {c}" for o, c in r["outcomes"].items()))
