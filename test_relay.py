@@ -769,19 +769,15 @@ def test_failures_cli_runs_the_graph_with_a_threshold_set_by_v_bar_and_rejects_a
 
 def test_failures_own_rho_starts_node_k_from_its_rho_k_and_wants_start_node(tmp_path, capsys):
     task = relay.cartpole_task()
-    graph = two_node_graph(task, v_bar=50.0)
-    graph[1].mu, graph[1].sigma = np.array([0.0, 1.0, 0.0, 0.0]), np.full(4, 0.01)
+    graph = two_node_graph(task, v_bar=0.0)  # V_0 increases in cos(theta): node 0's zone is the upper half
+    graph[1].mu, graph[1].sigma = np.zeros(4), np.full(4, 0.01)  # rho_1 upright, inside node 0's zone; rho hangs
     relay.save_graph(task, graph, tmp_path, seed=0)
-    assert failures.main(["cartpole", str(tmp_path), "--episodes", "3", "--start-node", "1", "--own-rho"]) == 0
-    assert capsys.readouterr().out.startswith("success from rho_1 ")
-    own = relay.evaluate(dataclasses.replace(task, mu_rho=graph[1].mu, sigma_rho=graph[1].sigma), graph, 7, 3,
-                         start_node=1)
-    plain = relay.evaluate(task, graph, 7, 3, start_node=1)
-    at_mu1 = task.obs_of_state(graph[1].mu[None], np)[0]  # the observation at rho_1's mean (its std 0.01)
-    assert np.abs(own.obs[0][0] - at_mu1).max() < 0.1 < np.abs(plain.obs[0][0] - at_mu1).max()
-    r = failures.failure_report(dataclasses.replace(task, mu_rho=graph[1].mu, sigma_rho=graph[1].sigma),
-                                graph, 7, 3, start_node=1)
-    assert r["success_rate"] == float(own.success.mean()) and not (tmp_path / "failures.json").exists()
+    for flags, first in (["--own-rho"], "node 0 3x"), ([], "node 1 3x"):  # handed to node 0 at once, or not
+        assert failures.main(["cartpole", str(tmp_path), "--episodes", "3", "--start-node", "1", *flags]) == 0
+        out = capsys.readouterr().out
+        assert out.startswith("success from rho_1 " if flags else "success from rho ")
+        assert f"in control after the first hand-overs: {first};" in out, out
+    assert not (tmp_path / "failures.json").exists()
     assert failures.main(["cartpole", str(tmp_path), "--own-rho"]) == 2
     assert "give --start-node K" in capsys.readouterr().err
 
