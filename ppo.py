@@ -329,12 +329,6 @@ class PPO:
         for e in self.envs:
             e.close()
 
-    def __enter__(self):  # `with PPO(...) as ppo:` closes the envs however training ends
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
 
 def fit_value(agent: Agent, obs: np.ndarray, returns: np.ndarray, epochs: int = 20, minibatch: int = 256,
               lr: float = 1e-3, seed: int = 0) -> tuple[float, float]:

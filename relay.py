@@ -435,22 +435,24 @@ def returns_to_go(rew: np.ndarray, tail: float, gamma: float) -> np.ndarray:
 def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: str, log=print,
                  on_update: Callable[[int], None] | None = None) -> None:
     """PPO on the last node under T_k and Eq. 4. Ours: its chain is checked from rho_k every node_eval_every updates
-    in node k's physics (a MANUAL subtask's env options; done: two checks >= node_success), each check refits
-    V_parent (`refit_parent`); a child keeps its last check's policy if done, else the better on fresh starts of its
-    best- and last-checked (children peak, then exploit V_parent), its parent as then; a root, PPO's last update."""
+    in node k's physics (a MANUAL subtask's env options; done: two checks >= node_success), each
+    check refits V_parent (`refit_parent`), and a child keeps the policy of its last check if done, else of its best
+    (children peak, then exploit V_parent), its parent as then; a root keeps PPO's last update, as PolicySearch."""
     k, node, sch = len(graph) - 1, graph[-1], task.schedule
     p = None if node.parent is None else graph[node.parent]
     # the parent's own regression data, so that fitting it to hand-over states keeps its own rho
     parent_data = None if p is None else [regression_data(task, graph, node.parent, seed + 6)]
     fns = [lambda: StartFrom(task.make_env(**node.env_kwargs), task, node.mu, node.sigma)] * task.ppo.n_envs
+    ppo = PPO(fns, task.ppo, agent=node.agent, step_hook=relay_hook(task, graph, k), seed=seed)
     ended_by = (("hand-over", "hook_end_rate") if p is not None else ("T0/T-end", "end_rate")
                 if task.root_termination is not None else None)  # what ends node k's episodes, its rate in info
     rho_name, eval_rng = f"rho_{k}" if ended_by else "rho", np.random.default_rng(seed + 1)
     best = {"rate": -1.0, "update": 0, "snap": None}  # the best-checked policy so far
-    last = {"rate": -1.0, "update": -1, "snap": None, "streak": 0}  # the last check
+    last = {"rate": -1.0, "update": -1, "snap": None, "streak": 0, "final": 0}  # the last check; the last update
     def callback(info):
         if on_update is not None:
             on_update(info["samples"])
+        last["final"] = info["update"]
         line = (f"[{label}] update {info['update']:3d}/{info['n_updates']}  samples {info['samples']:8,d}  return "
                 f"{info['mean_return']:10.1f}  " + (f"{ended_by[0]:>9} {100 * info[ended_by[1]]:5.1f}%  " if ended_by
                                                     else "") + f"{info['steps_per_s']:6.0f} steps/s")
@@ -461,7 +463,7 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
         starts = task.sample_states(node.mu, node.sigma, sch.node_eval_episodes, eval_rng)
         ro = execute(task, graph, starts, seed + 2, start_node=k, env_kwargs=node.env_kwargs)  # in node k's physics
         rate = float(ro.success.mean())
-        last.update(rate=rate, update=info["update"], snap=snapshot(node, p) if p else None,
+        last.update(rate=rate, update=info["update"], snap=(snapshot(node), snapshot(p)) if p else None,
                     streak=last["streak"] + 1 if rate >= sch.node_success else 0)
         log(f"{line}  chain success from {rho_name} {100 * rate:5.1f}%")
         if rate > best["rate"]:
@@ -469,30 +471,26 @@ def train_policy(task: Task, graph: list[Node], seed: int, budget: int, label: s
         if p is not None:
             refit_parent(task, graph, k, ro, parent_data, seed + info["update"])
         return last["streak"] >= 2
-    with PPO(fns, task.ppo, agent=node.agent, step_hook=relay_hook(task, graph, k), seed=seed) as ppo:
+    try:
         ppo.learn(budget, callback)
+    finally:
+        ppo.close()
     node.samples, node.done = ppo.samples, last["streak"] >= 2
-    kept, again = last if node.done or best["update"] == last["update"] else best, []
-    if kept is best and best["snap"] is not None:  # the best of many small checks is the luckiest: it and the last
-        starts = task.sample_states(node.mu, node.sigma, sch.eval_episodes, eval_rng)  # run again on the same
-        for c in (last, best):  # eval_episodes fresh starts, each with its parent as then; the better kept, ties: last
-            restore((node, p), c["snap"])
-            again += [execute(task, graph, starts, seed + 5, start_node=k, env_kwargs=node.env_kwargs).success.mean()]
-        kept = (last, best)[int(np.argmax(again))]
+    kept = last if node.done else best
     if kept["snap"] is not None:  # keep-best, children only: the policy of check `kept`, and its parent as then
-        restore((node, p), kept["snap"])
-        if not node.done:
-            log(f"[{label}] not done; keeping the policy of update {kept['update']}" + (f" (from {len(starts)} fresh "
-                f"starts: last check {100 * again[0]:.0f}%, best, update {best['update']}, {100 * again[1]:.0f}%)"
-                if again else ", its last check"))
+        restore(node, kept["snap"][0])
+        restore(p, kept["snap"][1])
+        if kept is best and best["update"] != last["final"]:
+            log(f"[{label}] not done; keeping the policy of update {best['update']} (chain success "
+                f"{100 * best['rate']:.1f}%; {100 * last['rate']:.1f}% at the last check)")
 
-def snapshot(*nodes: Node) -> tuple:
-    """pi_k, V_k (with their normalisers) and the threshold, zone and w of V_k: each node as it is now."""
-    return tuple((copy.deepcopy(n.agent.state_dict()), n.v_bar, n.zone, n.w) for n in nodes)
+def snapshot(node: Node) -> tuple:
+    """pi_k, V_k (with their normalisers) and the threshold, zone and w of V_k: a node as it is now."""
+    return copy.deepcopy(node.agent.state_dict()), node.v_bar, node.zone, node.w
 
-def restore(nodes, snap: tuple) -> None:
-    for n, (state, n.v_bar, n.zone, n.w) in zip(nodes, snap):
-        n.agent.load_state_dict(state)
+def restore(node: Node, snap: tuple) -> None:
+    node.agent.load_state_dict(snap[0])
+    node.v_bar, node.zone, node.w = snap[1:]
 
 def refit_parent(task: Task, graph: list[Node], k: int, ro: Rollouts, data: list, seed: int) -> None:
     """Ours (hand-over regression): V_parent fitted to the returns after the child's hand-overs, then V-bar."""
@@ -649,8 +647,10 @@ def _choose_edge(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndar
         entries = [e for e in entries if allowed[e]]
         if not len(idx) or not entries:
             continue
-        active[idx] = (np.asarray(entries)[np.argmax(np.stack([value(graph[e], obs[idx]) for e in entries]), 0)]
-                       if task.alg2.edge_choice == "value" else rng.choice(entries, size=len(idx)))
+        if task.alg2.edge_choice == "value":
+            active[idx] = np.asarray(entries)[np.argmax(np.stack([value(graph[e], obs[idx]) for e in entries]), 0)]
+        else:
+            active[idx] = rng.choice(entries, size=len(idx))
     return active
 
 def _hand_over(task: Task, graph: list[Node], active: np.ndarray, obs: np.ndarray, rng: np.random.Generator,

@@ -402,21 +402,6 @@ def test_ppo_pays_the_hook_bonus_only_when_the_hook_ends_the_episode():
     assert np.all(done[big]) and np.all(rew[~done.astype(bool)] < 4)
 
 
-
-def test_ppo_closes_its_envs_when_its_with_block_ends_even_by_an_error():
-    closed = []
-
-    class Closing(gym.Wrapper):
-        def close(self):
-            closed.append(self)
-            super().close()
-    with pytest.raises(RuntimeError), PPO([lambda: Closing(relay.cartpole_task().make_env())] * 2,
-                                          PPOConfig(n_envs=2, n_steps=16)) as ppo:
-        assert len(ppo.envs) == 2 and not closed
-        raise RuntimeError("training stopped")
-    assert len(closed) == 2
-
-
 # ------------------------------------------------------------------ execution
 def test_handover_happens_when_parent_value_exceeds_threshold():
     task = relay.cartpole_task()
@@ -1891,7 +1876,7 @@ def kept_child():
     seen = {}
 
     def on_update(samples):
-        seen[samples // 128] = (policy_part(graph[1].agent), relay.snapshot(graph[0])[0])
+        seen[samples // 128] = (policy_part(graph[1].agent), relay.snapshot(graph[0]))
     lines = []
     relay.train_node(task, graph, task.mu_rho, task.sigma_node, 0, seed=1, log=lines.append, on_update=on_update)
     return task, graph, seen, v_bar_trained, lines
@@ -1904,21 +1889,6 @@ def test_a_node_that_is_not_done_ends_on_its_best_checked_policy_not_on_its_last
     assert same_tensors(policy_part(child.agent), seen[4][0])  # update 4's policy, the best check ...
     assert not same_tensors(policy_part(child.agent), seen[5][0])  # ... not update 5's, which no check saw
     assert any("keeping the policy of update 4" in l for l in lines)
-
-
-@pytest.mark.parametrize("last_better", [True, False])
-def test_a_child_not_done_keeps_the_better_of_its_best_and_last_checked_policies_on_fresh_starts(last_better):
-    task = small_task(node_eval_every=2, node_steps=128 * 5, node_success=2.0)  # checks at updates 2 and 4
-    graph, seen, lines = [], {}, []
-    relay.train_node(task, graph, task.mu_rho0, task.sigma_rho0, None, seed=0, log=lambda *_: None)
-    # checks of 2 episodes: 100 % at update 2 (the best), 50 % at 4 (the last); then 4 fresh starts each, last first
-    task.success = planned(True, True, True, False, *[last_better] * 4, *[not last_better] * 4)
-    relay.train_node(task, graph, task.mu_rho, task.sigma_node, 0, seed=1, log=lines.append,
-                     on_update=lambda samples: seen.__setitem__(samples // 128, policy_part(graph[1].agent)))
-    assert same_tensors(policy_part(graph[1].agent), seen[4 if last_better else 2])
-    assert not same_tensors(policy_part(graph[1].agent), seen[2 if last_better else 4])
-    assert any(f"keeping the policy of update {4 if last_better else 2} (from 4 fresh starts: last check "
-               f"{100 * last_better}%, best, update 2, {100 * (not last_better)}%)" in line for line in lines)
 
 
 def test_the_kept_policy_comes_back_with_the_parent_its_check_ran_against(kept_child):
