@@ -161,6 +161,7 @@ def obs_z(node: Node, obs, xp=np):
 # ---- Sec. 3.1, Alg. 1 LearnRelayNetworks; MANUAL mode (Sec. 4.2) -------------------------
 class Training:
     """The graph Gamma so far, its run folder, seed, log and watcher (curve.watch(graph, samples): on_update)."""
+
     def __init__(self, task: Task, out: Path, seed: int, log, mode: str, curve, merge: bool | None, graph: list):
         self.task, self.out, self.seed, self.log, self.mode, self.curve, self.merge, self.graph = \
             task, out, seed, log, mode, curve, merge, graph
@@ -991,8 +992,7 @@ TASKS: dict[str, Callable[[], Task]] = {
     "cartpole": cartpole_task, "hopper": lambda: robot_task("hopper", "RelayHopper-v0", envs.Hopper, "supine"),
     "walker-push": lambda: robot_task("walker-push", "RelayWalker2D-v0", envs.Walker2D, "pushed", success_target=0.9,
                                       node_success=0.9, root_steps=1_500_000),  # bar = goal (README: "A node is done")
-    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", node_success=0.9,
-                                 root_steps=1_500_000), "humanoid": humanoid_task,  # walker-push's root (rho_0, T_0)
+    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine"), "humanoid": humanoid_task,
 }
 
 if __name__ == "__main__":

@@ -2048,11 +2048,10 @@ def test_the_readme_states_the_node_bars_the_tasks_use():
     bullet = text[text.index("**A node is done**"):].split("\n- ")[0]
     default = relay.Schedule.__dataclass_fields__["node_success"].default
     assert f"default {default}" in bullet and f"cartpole {relay.cartpole_task().schedule.node_success}" in bullet
-    assert {relay.TASKS[t]().schedule.node_success for t in ("hopper", "humanoid")} == {0.8}
-    push, supine = relay.TASKS["walker-push"]().schedule, relay.TASKS["walker"]().schedule
+    assert {relay.TASKS[t]().schedule.node_success for t in ("hopper", "walker", "humanoid")} == {0.8}
+    push = relay.TASKS["walker-push"]().schedule
     assert (push.node_success, push.root_steps) == (push.success_target, 1_500_000)
-    assert (supine.node_success, supine.root_steps) == (push.node_success, push.root_steps)  # one root, trained alike
-    assert "the hopper and humanoid 0.8" in bullet and "the walkers 0.9" in bullet and "the walkers 1.5M" in bullet
+    assert "the robots 0.8" in bullet and "walker-push 0.9" in bullet and "walker-push 1.5M" in bullet
 
 
 def test_the_readme_counts_the_task_fields_and_names_each_optional_one():
