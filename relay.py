@@ -992,8 +992,7 @@ TASKS: dict[str, Callable[[], Task]] = {
     "cartpole": cartpole_task, "hopper": lambda: robot_task("hopper", "RelayHopper-v0", envs.Hopper, "supine"),
     "walker-push": lambda: robot_task("walker-push", "RelayWalker2D-v0", envs.Walker2D, "pushed", success_target=0.9,
                                       node_success=0.9, root_steps=1_500_000),  # bar = goal (README: "A node is done")
-    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine", node_eval_episodes=32),
-    "humanoid": humanoid_task,
+    "walker": lambda: robot_task("walker", "RelayWalker2D-v0", envs.Walker2D, "supine"), "humanoid": humanoid_task,
 }
 
 if __name__ == "__main__":
